@@ -1,0 +1,105 @@
+"""The ``jaxchain`` command: subcommands for simulation, fitting and benchmarks."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import __version__
+
+
+def _add_simulate(sub) -> None:
+    p = sub.add_parser("simulate", help="simulate one conveyor run and write its record",
+                       description="Simulate one conveyor run from rest; the CSV has the time base and "
+                                   "units of a measured record, so the two compare directly.")
+    p.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the built-in 9 m U-layout rig)")
+    p.add_argument("--run", dest="run_id", default=None, help="run id from the dataset's runs.csv")
+    p.add_argument("--speed", type=float, default=None, help="nominal conveying speed, m/s")
+    p.add_argument("--load", type=float, default=None, help="goods mass on the carry strand, kg")
+    p.add_argument("--rail", default=None, help="slide rail (a friction table of the parameters)")
+    p.add_argument("--teeth", type=int, default=None, help="drive sprocket teeth (default: the rig's)")
+    p.add_argument("--duration", type=float, default=60.0, help="simulated time, s (default 60)")
+    p.add_argument("--segment-links", type=int, default=1, help="links per segment of the reduced model (1: full)")
+    p.add_argument("--params", type=Path, default=None, help="params.toml (DATA.md); default: built-in")
+    p.add_argument("--dt", type=float, default=None, help="force a time step, s (refused beyond the stability limit)")
+    p.add_argument("--float64", action="store_true", help="simulate in double precision")
+    p.add_argument("--out", type=Path, default=None, help="CSV: time_s, accel_m_s2, speed_m_s, drive_force_N")
+    p.add_argument("--plot", type=Path, default=None, help="PNG: acceleration, speed and spectrum")
+    p.set_defaults(func=_simulate)
+
+
+def _simulate(args) -> int:
+    from .io import write_csv_atomic, save_figure_atomic
+    from .rig import load_dataset
+    from .simulate import simulate
+
+    run = None
+    measured = None
+    if args.run_id is not None:
+        if args.dataset is None:
+            raise SystemExit("--run needs --dataset")
+        ds = load_dataset(args.dataset)
+        run = ds.run(args.run_id)
+        measured = ds.record(args.run_id)
+    elif args.speed is None or args.load is None:
+        raise SystemExit("give --run RUN_ID, or --speed and --load (and --rail, --teeth)")
+    res = simulate(args.dataset, args.params, run=run, speed_m_s=args.speed, load_kg=args.load, rail=args.rail,
+                   teeth=args.teeth, duration_s=args.duration, segment_links=args.segment_links, dt_s=args.dt,
+                   float64=args.float64)
+    rec = res.record
+    if args.out:
+        write_csv_atomic(rec[["time_s", "accel_m_s2", "speed_m_s", "drive_force_N"]], args.out)
+        print(f"wrote {args.out}")
+    if args.plot:
+        from .plotting import plot_record
+
+        title = args.run_id or f"v = {rec.speed_m_s.iloc[-1]:.3g} m/s"
+        fig = plot_record(rec, measured=measured, sample_rate_hz=res.model.rig.sample_rate_hz, title=title)
+        save_figure_atomic(fig, args.plot)
+        print(f"wrote {args.plot}")
+    after = rec[rec.time_s >= min(20.0, rec.time_s.iloc[-1] / 2)]
+    print(f"dt = {res.dt_s:.3g} s (limit {res.step_limit_s:.3g} s), {res.model.segments} segments; "
+          f"after run-in: mean speed {after.speed_m_s.mean():.4f} m/s, RMS acceleration "
+          f"{after.accel_m_s2.std():.4g} m/s², mean drive force {after.drive_force_N.mean():.1f} N")
+    return 0
+
+
+def _subcommand_registrars():
+    """Modules that add their own subcommands (each has ``register(subparsers)``)."""
+    import importlib
+
+    names = ["fitting.cli_hysteresis", "jaxchain.bench"]
+    mods = []
+    for n in names:
+        try:
+            mods.append(importlib.import_module(n))
+        except ModuleNotFoundError as exc:
+            if exc.name != n:
+                raise
+    return mods
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxchain", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"jaxchain {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_simulate(sub)
+    for mod in _subcommand_registrars():
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .errors import DatasetError, SimulationDiverged, UnstableTimeStepError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (DatasetError, UnstableTimeStepError, SimulationDiverged) as exc:
+        print(f"jaxchain {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

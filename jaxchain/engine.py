@@ -1,0 +1,82 @@
+"""Running many variants fast: chunks that fit in cache, sharded over devices.
+
+Variants are grouped into chunks of ``chunk`` variants (state (n, chunk) per
+chunk, variants innermost so the per-link arithmetic vectorises across them);
+``lax.map`` walks the chunks one after another so each chunk's state stays in
+cache, and ``shard_map`` spreads the chunks over all devices of a 1-D mesh
+named ``variants`` (CPU devices, GPUs, or the devices of several hosts after
+``jax.distributed.initialize()``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .model import ChainModel
+from .params import ModelParams
+from .stepper import ChainState, StepperConfig, advance, initial_state
+
+try:  # jax ≥ 0.7 exports shard_map at the top level
+    from jax import shard_map as _shard_map
+except ImportError:  # pragma: no cover - older jax
+    from jax.experimental.shard_map import shard_map as _shard_map
+
+DEFAULT_CHUNK = 64
+
+
+def variant_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named 'variants' over the given (default: all) devices."""
+    devs = np.asarray(jax.devices() if devices is None else devices)
+    return Mesh(devs.reshape(-1), ("variants",))
+
+
+def chunk_layout(batch: int, chunk: int, n_devices: int) -> tuple[int, int]:
+    """(chunk size, number of chunks) covering ``batch`` variants, chunks divisible by devices."""
+    chunk = max(1, min(chunk, -(-batch // n_devices)))
+    chunks = -(-batch // chunk)
+    chunks = -(-chunks // n_devices) * n_devices
+    return chunk, chunks
+
+
+def to_chunks(p: ModelParams, chunk: int, chunks: int, dtype) -> ModelParams:
+    """Leaves (B,) → (chunks, chunk), padded by repeating the last variant."""
+    total = chunk * chunks
+
+    def f(x):
+        x = jnp.ravel(jnp.asarray(x, dtype))
+        x = jnp.broadcast_to(x, (max(x.size, 1),)) if x.size == 1 else x
+        if x.size == 1:
+            x = jnp.broadcast_to(x, (total,))
+        else:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (total - x.size,))])
+        return x.reshape(chunks, chunk)
+
+    return jax.tree_util.tree_map(f, p)
+
+
+def initial_chunks(model: ChainModel, chunk: int, chunks: int, sections: int, dtype) -> ChainState:
+    """The rest state of every chunk, leaves with a leading (chunks,) axis."""
+    one = initial_state(model, chunk, sections, dtype, link_axis=0)
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (chunks,) + x.shape), one)
+
+
+@functools.lru_cache(maxsize=64)
+def chunked_advance(model: ChainModel, cfg: StepperConfig, blocks: int, mesh: Mesh):
+    """A jitted fn(p_chunks, state_chunks, first_sample) → (state_chunks, outputs).
+
+    Outputs have leaves of shape (chunks, blocks, chunk) (fields: (chunks, frames, n, chunk)).
+    """
+    assert cfg.link_axis == 0
+
+    def local(p, st, k0):
+        return jax.lax.map(lambda a: advance(model, cfg, a[0], a[1], k0, blocks), (p, st))
+
+    spec = PartitionSpec("variants")
+    fn = _shard_map(local, mesh=mesh, in_specs=(spec, spec, PartitionSpec()), out_specs=spec)
+    sharding = NamedSharding(mesh, spec)
+    return jax.jit(fn, in_shardings=(sharding, sharding, None), out_shardings=sharding)

@@ -1,0 +1,106 @@
+"""Zener_M viscoelastic material law with force-dependent coefficients (MODEL.md 2).
+
+Each chain element is a spring k1 in parallel with a Maxwell arm (spring k2 in
+series with damper d2); k1 = p1 + p4·F⁺ and d2 = p3 + p5·F⁺ depend on the
+element's own tensile force.  Compression is met by a tangent stiffness that
+drops to ``COMPRESSION_TANGENT`` of the tensile one (the chain buckles or
+sags), written through the elastic strain measure E(Δq) = ∫₀^Δq s so that the
+elastic force stays monotone.
+
+All functions work element-wise on arrays of any shape and are differentiable.
+
+References:
+    Strobel, Sumpf, Bartsch: Influences on dynamic behavior of sliding chain
+    conveyors. Vibroengineering Procedia 2018.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .params import ZenerParams
+
+COMPRESSION_TANGENT = 0.01
+"""ε_c: tangent stiffness under compression relative to tension."""
+
+COMPRESSION_RAMP_M = 1.0e-5
+"""Width of the smooth tension→compression transition in Δq (0.01 mm per link)."""
+
+
+def _smoothstep(y):
+    y = jnp.clip(y, 0.0, 1.0)
+    return y * y * (3.0 - 2.0 * y)
+
+
+def tangent_scale(dq):
+    """s(Δq): 1 in tension, ε_c in compression, a smoothstep over [−0.01 mm, 0].
+
+    Args:
+        dq: per-link deformation Δq in m, any shape.
+    """
+    y = (dq + COMPRESSION_RAMP_M) / COMPRESSION_RAMP_M
+    return COMPRESSION_TANGENT + (1.0 - COMPRESSION_TANGENT) * _smoothstep(y)
+
+
+def elastic_strain(dq):
+    """E(Δq) = ∫₀^Δq s(ξ) dξ in m: Δq in tension, ε_c-softened in compression.
+
+    Closed form of the integral of ``tangent_scale``; C² in Δq.
+    """
+    eps, w = COMPRESSION_TANGENT, COMPRESSION_RAMP_M
+    y = jnp.clip((dq + w) / w, 0.0, 1.0)
+    ramp = w * (eps * (y - 1.0) + (1.0 - eps) * (y**3 - 0.5 * y**4 - 0.5))
+    return jnp.maximum(dq, 0.0) + ramp + eps * jnp.minimum(dq + w, 0.0)
+
+
+def zener_coefficients(force, mat: ZenerParams):
+    """k1, k2 (N/m) and d2 (N·s/m) at the element's current force (N)."""
+    f_plus = jnp.maximum(force, 0.0)
+    k1 = mat.p1_N_per_m + mat.p4_per_m * f_plus
+    d2 = mat.p3_Ns_per_m + mat.p5_s_per_m * f_plus
+    return k1, mat.p2_N_per_m, d2
+
+
+def _phi_functions(x):
+    """φ1 = (1 − e^−x)/x and φ2 = (x − 1 + e^−x)/x², accurate for small x too.
+
+    Below x = 0.05 a series to x⁴ (relative error < 5·10⁻¹⁰); above,
+    φ1 from expm1 and φ2 = (1 − φ1)/x, which keep float32 precise.
+    """
+    small = x < 0.05
+    xs = jnp.where(small, 0.05, x)  # keeps the unused branch finite (gradients)
+    phi1_exact = -jnp.expm1(-xs) / xs
+    phi1 = jnp.where(small, 1.0 - x / 2.0 * (1.0 - x / 3.0 * (1.0 - x / 4.0 * (1.0 - x / 5.0))), phi1_exact)
+    phi2 = jnp.where(small, 0.5 - x / 6.0 * (1.0 - x / 4.0 * (1.0 - x / 5.0 * (1.0 - x / 6.0))),
+                     (1.0 - phi1_exact) / xs)
+    return phi1, phi2
+
+
+def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams):
+    """Advance the element force over one step of length ``dt``.
+
+    Exact solution of Ḟ = (k2/d2)(k1·E − F) + (k1 + k2)·Ė with the
+    coefficients frozen at the start of the step and E moving linearly from
+    ``strain_old`` to ``strain_new`` (both from :func:`elastic_strain`).  Exact
+    for the standard linear solid (p4 = p5 = 0) under a constant-rate ramp,
+    and stable for any step.
+
+    Args:
+        force: F at the start of the step, N, shape (...).
+        strain_old, strain_new: E at the start and end of the step, m, shape (...).
+        dt: step in s (scalar or broadcastable).
+        mat: Zener_M parameters in SI units (leaves broadcastable to ``force``).
+
+    Returns:
+        F at the end of the step, N, shape (...).
+    """
+    k1, k2, d2 = zener_coefficients(force, mat)
+    x = k2 / d2 * dt
+    phi1, phi2 = _phi_functions(x)
+    decay = 1.0 - x * phi1  # = e^{-x}
+    d_strain = strain_new - strain_old
+    return (
+        force * decay
+        + (1.0 - decay) * k1 * strain_old
+        + d_strain * ((k1 + k2) * phi1 + k1 * x * phi2)
+    )

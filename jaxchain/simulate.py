@@ -1,0 +1,233 @@
+"""``simulate``: one conveyor run (or a batch of variants) from rest, as a DataFrame.
+
+The time step follows from the chain's highest eigenfrequency; the run is
+advanced in compiled chunks of simulated time so that a progress bar can
+follow it and memory stays bounded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from .errors import SimulationDiverged, UnstableTimeStepError
+from .linear import STEP_SAFETY, highest_angular_frequency
+from .model import ChainModel, build_model
+from .params import ModelParams, ParameterSet, load_params
+from .rig import Rig, Run, load_rig
+from .sensor import logger_filter
+from .stepper import ChainState, StepperConfig, advance, initial_state, record, energies
+
+CHUNK_S = 2.0
+"""Simulated time per compiled chunk, s."""
+
+RECORD_COLUMNS = ("time_s", "accel_m_s2", "speed_m_s", "drive_force_N", "inlet_force_N")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationResult:
+    """A simulated run.
+
+    Attributes:
+        record: DataFrame at the sensor rate with columns time_s,
+            accel_m_s2 (tracked link, logger-filtered), speed_m_s (tracked link),
+            drive_force_N (sum over held links), inlet_force_N (tractive force at
+            the drive inlet); for a batch, one more column ``variant``.
+        dt_s: integration step used, s.
+        step_limit_s: stability limit of the explicit stepper, s.
+        model: the static chain model.
+        fields: with ``field_every``, {'time_s': (frames,), 'force_N': (frames, n, B),
+            'speed_m_s': (frames, n, B)}; else None.
+        energy: with ``energy=True``, {'drive_work_J', 'friction_work_J', 'damper_loss_J',
+            'kinetic_J', 'elastic_J'} each (B,); else None.
+    """
+
+    record: pd.DataFrame
+    dt_s: float
+    step_limit_s: float
+    model: ChainModel
+    fields: dict | None = None
+    energy: dict | None = None
+
+
+@functools.lru_cache(maxsize=32)
+def cached_model(rig: Rig, segment_links: int) -> ChainModel:
+    """The static model of a rig, built once (so compiled code is reused)."""
+    return build_model(rig, segment_links)
+
+
+def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = None) -> tuple[float, int, float]:
+    """The integration step: (dt, steps per sensor sample, stability limit).
+
+    Without ``dt_s``: STEP_SAFETY × 2/ω_max, rounded down to a whole number of
+    steps per sensor sample.  A requested ``dt_s`` beyond the limit is refused.
+    """
+    limit = 2.0 / highest_angular_frequency(model, p)
+    period = 1.0 / model.rig.sample_rate_hz
+    if dt_s is None:
+        dt_s = STEP_SAFETY * limit
+    elif dt_s > limit:
+        raise UnstableTimeStepError(
+            f"time step {dt_s:.3g} s exceeds the stability limit {limit:.3g} s of this chain "
+            f"(highest eigenfrequency {1 / (math.pi * limit):.4g} Hz for {model.segments} segments); "
+            f"use dt_s ≤ {limit:.3g} s, or leave it out to choose {STEP_SAFETY:g} of the limit"
+        )
+    steps = max(1, math.ceil(period / dt_s - 1e-9))
+    return period / steps, steps, limit
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_advance(model: ChainModel, cfg: StepperConfig, blocks: int):
+    return jax.jit(lambda p, st, k0: advance(model, cfg, p, st, k0, blocks))
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_record(model: ChainModel, h: float, energy: bool, link_axis: int):
+    def fn(p, st):
+        out = record(model, p, st, h, link_axis)
+        if energy:
+            out.update(energies(model, p, st, h, link_axis))
+        return out
+    return jax.jit(fn)
+
+
+SMALL_BATCH = 16
+"""Below this many variants the state is laid out (variants, segments)."""
+
+
+def batch_size(p: ModelParams) -> int:
+    """B: the common length of the parameter leaves (1 if all are scalars)."""
+    sizes = {int(np.size(x)) for x in jax.tree_util.tree_leaves(p)} - {1}
+    if len(sizes) > 1:
+        raise ValueError(f"parameter leaves have different batch sizes {sorted(sizes)}")
+    return sizes.pop() if sizes else 1
+
+
+def broadcast_params(p: ModelParams, batch: int, dtype, link_axis: int = 0) -> ModelParams:
+    """Every leaf as an array of the given dtype, shape (B,) (link_axis 0) or (B, 1) (link_axis 1)."""
+    shape = (batch,) if link_axis == 0 else (batch, 1)
+    return jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(jnp.reshape(jnp.asarray(x, dtype), (-1,) + shape[1:]), shape), p)
+
+
+def run_model(model: ChainModel, p: ModelParams, duration_s: float, *, dt_s: float | None = None,
+              float64: bool = False, field_every: int = 0, energy: bool = False,
+              progress: bool | None = None, check_finite: bool = True) -> SimulationResult:
+    """Simulate ``duration_s`` of B variants of ``model`` from rest.
+
+    Raises:
+        UnstableTimeStepError: ``dt_s`` beyond the stability limit.
+        SimulationDiverged: a non-finite value appeared (``check_finite``); the
+            message gives the time, the link and (for a batch) the variant.
+    """
+    if duration_s <= 0:
+        raise ValueError(f"duration_s must be positive, got {duration_s}")
+    with jax.enable_x64(bool(float64)):
+        return _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite)
+
+
+def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite):
+    dtype = jnp.float64 if float64 else jnp.float32
+    B = batch_size(p)
+    h, M, limit = choose_time_step(model, p, dt_s)
+    fs = model.rig.sample_rate_hz
+    samples = int(round(duration_s * fs))
+    chunk = max(1, int(round(CHUNK_S * fs)))
+    if field_every:
+        chunk = max(field_every, chunk // field_every * field_every)
+    ax = 1 if B < SMALL_BATCH else 0
+    cfg = StepperConfig(dt_s=h, steps_per_sample=M, field_every=field_every, energy=energy,
+                        link_axis=ax)
+    pb = broadcast_params(p, B, dtype, ax)
+    sections = logger_filter(fs, h).shape[0]
+    state = initial_state(model, B, sections, dtype, ax)
+    first = _compiled_record(model, h, False, ax)(pb, state)
+    pieces = {k: [np.asarray(v)[None]] for k, v in first.items()}
+    done = 1
+    show = progress if progress is not None else samples * M * model.segments * B > 2e8
+    bar = tqdm(total=samples, initial=1, unit="sample", desc="simulate", disable=not show, leave=False)
+    step = _compiled_advance(model, cfg, chunk)
+    while done < samples:
+        state, out = step(pb, state, jnp.asarray(done - 1, jnp.int32))
+        for k, v in out.items():
+            pieces.setdefault(k, []).append(np.asarray(v))
+        done += chunk
+        bar.update(min(chunk, samples - bar.n))
+    bar.close()
+    out = {k: np.concatenate(v)[: (samples if k in first else None)] for k, v in pieces.items()}
+    first_bad = np.asarray(state.first_bad)
+    if check_finite and (first_bad >= 0).any():
+        b = int(np.flatnonzero(first_bad >= 0)[0])
+        link = model.link_of_segment(int(np.asarray(state.bad_link)[b]))
+        raise SimulationDiverged(first_bad[b] / fs, link, b if B > 1 else None)
+    time = np.arange(samples) / fs
+    cols = {"time_s": np.tile(time, B) if B > 1 else time}
+    for k in RECORD_COLUMNS[1:]:
+        cols[k] = out[k].T.reshape(-1) if B > 1 else out[k][:, 0]
+    if B > 1:
+        cols["variant"] = np.repeat(np.arange(B), samples)
+    df = pd.DataFrame(cols)
+    fields = None
+    if field_every:
+        frames = samples // field_every
+        as_nb = (lambda a: a) if ax == 0 else (lambda a: np.swapaxes(a, 1, 2))
+        fields = {"time_s": (np.arange(frames) + 1) * field_every / fs,
+                  "force_N": as_nb(out["force_N"][:frames]), "speed_m_s": as_nb(out["speed_field_m_s"][:frames])}
+    en = None
+    if energy:
+        fin = _compiled_record(model, h, True, ax)(pb, state)
+        w = np.asarray(state.work)
+        en = {"drive_work_J": w[0], "friction_work_J": w[1], "damper_loss_J": w[2],
+              "kinetic_J": np.asarray(fin["kinetic_J"]), "elastic_J": np.asarray(fin["elastic_J"]),
+              "duration_s": (samples - 1) / fs if samples > 1 else 0.0}
+    return SimulationResult(df, h, limit, model, fields, en)
+
+
+def simulate(rig: Rig | str | None = None, params: ParameterSet | str | None = None, *,
+             run: Run | str | None = None, speed_m_s: float | None = None, load_kg: float | None = None,
+             rail: str | None = None, teeth: float | None = None, duration_s: float = 60.0,
+             segment_links: int = 1, dt_s: float | None = None, float64: bool = False,
+             field_every: int = 0, progress: bool | None = None) -> SimulationResult:
+    """Simulate one conveyor run from rest.
+
+    Args:
+        rig: a :class:`Rig`, a dataset folder, or None for the built-in 9 m U-layout rig.
+        params: a :class:`ParameterSet`, a params.toml path, or None for the defaults.
+        run: a :class:`Run` or, with a dataset folder as ``rig``, a run id from its runs.csv;
+            otherwise give ``speed_m_s``, ``load_kg``, ``rail`` and ``teeth``
+            (teeth default: the rig's drive; rail default: the first of the parameters).
+        duration_s: simulated time, s.
+        segment_links: K links per segment (1: the full model).
+        dt_s: force a time step (refused beyond the stability limit).
+        float64: simulate in double precision.
+        field_every: also keep the force and speed of every segment every this many samples.
+
+    Returns:
+        :class:`SimulationResult`; its ``record`` has the columns of a measured record
+        (time_s, accel_m_s2) plus speed_m_s, drive_force_N, inlet_force_N.
+    """
+    dataset_dir = rig if isinstance(rig, str | bytes) or hasattr(rig, "__fspath__") else None
+    rig_obj = rig if isinstance(rig, Rig) else load_rig(rig)
+    pset = params if isinstance(params, ParameterSet) else load_params(params)
+    if isinstance(run, str):
+        if dataset_dir is None:
+            raise ValueError("a run id needs a dataset folder as rig")
+        from .rig import load_dataset
+
+        run = load_dataset(dataset_dir).run(run)
+    if run is not None:
+        speed_m_s, load_kg, rail, teeth = run.speed_m_s, run.load_kg, run.rail, run.teeth
+    if speed_m_s is None or load_kg is None:
+        raise ValueError("give a run, or speed_m_s and load_kg")
+    rail = rail if rail is not None else next(iter(pset.friction))
+    teeth = teeth if teeth is not None else rig_obj.teeth
+    p = pset.for_run(speed_m_s, load_kg, rail, teeth)
+    model = cached_model(rig_obj, segment_links)
+    return run_model(model, p, duration_s, dt_s=dt_s, float64=float64, field_every=field_every, progress=progress)

@@ -1,0 +1,264 @@
+"""The explicit chain stepper: one step of the whole chain, and ``lax.scan`` over steps.
+
+Scheme (per step of length h, all links at once, variants in the last axis):
+
+1. loop positions s = (s₀ + X_ref(t) + u) mod L decide each link's section
+   properties (:mod:`jaxchain.layout`);
+2. forces at the start of the step: elements F_i − F_{i−1}, friction,
+   drive coupling, brake;
+3. velocities by a linearly implicit Euler step: the velocity-dependent forces
+   (regularised friction, the drive's damper) enter through their Jacobian,
+   v' = v + h·f / (m + h·C), so the stiff stick regime of tanh(v/v_ε) costs
+   no stability;
+4. displacements u' = u + h·(v' − v_ref) (semi-implicit, symplectic in the
+   elastic part);
+5. element forces by the exact exponential Zener update over the step.
+
+Positions are displacements u from the rigid reference motion (the drive's
+mean travel), so float32 resolves the link stretch.  State arrays have shape
+(segments, variants).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .drive import polygon_motion, reference_speed, reference_travel
+from .layout import section_properties
+from .material import elastic_strain, zener_step
+from .model import FRICTION_REG_SPEED_M_S, GRAVITY_M_S2, ChainModel
+from .params import ModelParams, ZenerParams
+from .sensor import filter_step, logger_filter
+
+
+@dataclasses.dataclass(frozen=True)
+class StepperConfig:
+    """Static settings of one simulation (they fix the shape of the computation).
+
+    Attributes:
+        dt_s: integration step, s.
+        steps_per_sample: integration steps per sensor sample.
+        field_every: record the full force/speed fields every this many samples (0: never).
+        energy: accumulate the work of drive, friction and dampers (diagnostics).
+        link_axis: axis of the links in the state arrays: 0 for (segments, variants),
+            fastest for many variants (the per-link work vectorises across them);
+            1 for (variants, segments), fastest for a few.
+    """
+
+    dt_s: float
+    steps_per_sample: int
+    field_every: int = 0
+    energy: bool = False
+    link_axis: int = 0
+
+
+class ChainState(NamedTuple):
+    """State of B variants of an n-segment chain.
+
+    u: displacement from the rigid reference motion, m, (n, B) (or (B, n), see
+    StepperConfig.link_axis); v: speed, m/s; force: element tensile force, N;
+    strain: element elastic strain E(Δq) per link, m;
+    filt: logger filter delay states, (S, 2, B); accel: filtered tracked-link
+    acceleration, m/s², (B,); step: steps taken (scalar int);
+    first_bad, bad_link: first sample with a non-finite value and the segment
+    where it appeared, −1 while finite, (B,); work: accumulated work of drive,
+    friction and dampers, J, (3, B) (zeros unless energy is on).
+    """
+
+    u: jax.Array
+    v: jax.Array
+    force: jax.Array
+    strain: jax.Array
+    filt: jax.Array
+    accel: jax.Array
+    step: jax.Array
+    first_bad: jax.Array
+    bad_link: jax.Array
+    work: jax.Array
+
+
+def initial_state(model: ChainModel, batch: int, sections: int, dtype, link_axis: int = 0) -> ChainState:
+    """At rest, unstretched (Δq = 0, F = 0)."""
+    shape = (model.segments, batch) if link_axis == 0 else (batch, model.segments)
+    z = jnp.zeros(shape, dtype)
+    minus = -jnp.ones((batch,), jnp.int32)
+    return ChainState(z, z, z, z, jnp.zeros((sections, 2, batch), dtype), jnp.zeros((batch,), dtype),
+                      jnp.zeros((), jnp.int32), minus, minus, jnp.zeros((3, batch), dtype))
+
+
+def scaled_material(p: ModelParams) -> ZenerParams:
+    """The material law with the stiffness variant applied (p1, p2, p4 scaled)."""
+    m, s = p.material, p.stiffness_scale
+    return ZenerParams(m.p1_N_per_m * s, m.p2_N_per_m * s, m.p3_Ns_per_m, m.p4_per_m * s, m.p5_s_per_m)
+
+
+class _Loads(NamedTuple):
+    mass: jax.Array          # segment mass with goods, kg
+    force: jax.Array         # explicit force at the start of the step, N
+    damping: jax.Array       # Jacobian −∂f/∂v of the velocity-dependent forces, N·s/m
+    friction: jax.Array      # friction + brake force, N (for the energy account)
+    friction_damping: jax.Array
+    drive: jax.Array         # drive coupling force, N
+    drive_damping: jax.Array
+
+
+def wrap(x, period):
+    """x mod period for period > 0 (floor-based: ``jnp.mod`` lowers to a slow scalar fmod on CPU)."""
+    return x - period * jnp.floor(x / period)
+
+
+def per_link(values: np.ndarray, link_axis: int, dtype):
+    """A per-segment constant (n,) shaped to broadcast against the state."""
+    v = jnp.asarray(values, dtype)
+    return v[:, None] if link_axis == 0 else v[None, :]
+
+
+def segment_loads(model: ChainModel, p: ModelParams, t, u, v, force, link_axis: int = 0) -> _Loads:
+    """Forces on every segment at time t for displacements u, speeds v, element forces F.
+
+    Parameter leaves broadcast against the state: shape (B,) for link_axis 0, (B, 1) for 1.
+    """
+    run = p.run
+    L, P, K = model.length_m, model.pitch_m, model.segment_links
+    s0 = per_link(model.initial_position_m, link_axis, u.dtype)
+    s = wrap(s0 + reference_travel(t, run.speed_m_s) + u, L)
+    bc = section_properties(model.layout, s)
+    load_per_m = run.load_kg * GRAVITY_M_S2 / model.rig.carry_length_m
+    mass = model.mass_kg + bc["goods"] * (run.load_kg * model.goods_per_kg_load)
+    force_prev = jnp.take(force, model.prev_index, axis=link_axis)
+    pressing = jnp.maximum(0.5 * (force_prev + force), 0.0)
+    normal = bc["rail"] * mass * GRAVITY_M_S2 + bc["slide_curvature_per_m"] * P * pressing
+    fr = p.friction
+    mu = fr.mu0 + fr.G_s_per_m * jnp.abs(v) + fr.H_m_per_N * load_per_m
+    slip = jnp.tanh(v / FRICTION_REG_SPEED_M_S)
+    resist = mu * normal
+    if model.layout.has_brake:
+        resist = resist + bc["brake_N_per_m"] * P
+    friction = -resist * slip
+    friction_damping = resist * (1.0 - slip * slip) / FRICTION_REG_SPEED_M_S
+    offset, v_c = polygon_motion(t, run.speed_m_s, model.rig.pitch_m, run.teeth)
+    k_drive = bc["drive"] * (K * p.drive.k_D_N_per_m)
+    c_drive = bc["drive"] * (K * p.drive.c_D_Ns_per_m)
+    drive = k_drive * (offset - u) + c_drive * (v_c - v)
+    total = force - force_prev + friction + drive
+    return _Loads(mass, total, friction_damping + c_drive, friction, friction_damping, drive, c_drive)
+
+
+def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelParams,
+               state: ChainState) -> ChainState:
+    """Advance B variants by one step of cfg.dt_s."""
+    h = cfg.dt_s
+    dtype = state.u.dtype
+    t = state.step.astype(dtype) * h
+    ax = cfg.link_axis
+    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax)
+    dv = h * loads.force / (loads.mass + h * loads.damping)
+    v_new = state.v + dv
+    u_new = state.u + h * (v_new - reference_speed(t + 0.5 * h, p.run.speed_m_s))
+    dq = (jnp.take(u_new, model.next_index, axis=ax) - u_new) / model.segment_links
+    strain_new = elastic_strain(dq)
+    mat = scaled_material(p)
+    force_new = zener_step(state.force, state.strain, strain_new, h, mat)
+    tr = model.tracked
+    filt, accel = filter_step(sos, state.filt, jnp.take(dv, tr, axis=ax) / h)
+    work = state.work
+    if cfg.energy:
+        v_mid = state.v + 0.5 * dv
+        w_drive = jnp.sum((loads.drive - loads.drive_damping * dv) * v_mid, axis=ax)
+        w_fric = jnp.sum((loads.friction - loads.friction_damping * dv) * v_mid, axis=ax)
+        f_maxwell = state.force - (mat.p1_N_per_m + mat.p4_per_m * jnp.maximum(state.force, 0.0)) * state.strain
+        d2 = mat.p3_Ns_per_m + mat.p5_s_per_m * jnp.maximum(state.force, 0.0)
+        w_damp = jnp.sum(model.segment_links * f_maxwell**2 / d2, axis=ax)
+        work = work + h * jnp.stack([w_drive, w_fric, w_damp])
+    return ChainState(u_new, v_new, force_new, strain_new, filt, accel, state.step + 1,
+                      state.first_bad, state.bad_link, work)
+
+
+def record(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0) -> dict[str, jax.Array]:
+    """Sensor-rate outputs of a state, each shape (B,)."""
+    t = state.step.astype(state.u.dtype) * h
+    ax = link_axis
+    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax)
+    # tractive force entering the drive: the element one blend width ahead of the
+    # inlet (outside the held links), interpolated between its two neighbours
+    P, n = model.pitch_m, model.segments
+    q = (model.rig.drive_inlet_m - model.layout.blend_m - model.initial_position_m[0] - 0.5 * P
+         - reference_travel(t, p.run.speed_m_s)) / P
+    q = wrap(jnp.ravel(q), n)
+    i0 = jnp.floor(q).astype(jnp.int32)
+    w = q - i0
+
+    def element(i):
+        idx = i[None, :] if ax == 0 else i[:, None]
+        return jnp.take_along_axis(state.force, idx % n, axis=ax).ravel()
+
+    f0, f1 = element(i0), element(i0 + 1)
+    return {
+        "accel_m_s2": state.accel,
+        "speed_m_s": jnp.take(state.v, model.tracked, axis=ax),
+        "drive_force_N": jnp.sum(loads.drive, axis=ax),
+        "inlet_force_N": (1.0 - w) * f0 + w * f1,
+    }
+
+
+def _check_finite(state: ChainState, sample, link_axis: int) -> ChainState:
+    bad = ~jnp.isfinite(state.u) | ~jnp.isfinite(state.v) | ~jnp.isfinite(state.force)
+    any_bad = jnp.any(bad, axis=link_axis)
+    new = any_bad & (state.first_bad < 0)
+    first = jnp.where(new, sample, state.first_bad)
+    link = jnp.where(new, jnp.argmax(bad, axis=link_axis).astype(jnp.int32), state.bad_link)
+    return state._replace(first_bad=first, bad_link=link)
+
+
+def energies(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0) -> dict[str, jax.Array]:
+    """Kinetic and elastic energy of a state, J, each (B,) (elastic: exact for p4 = p5 = 0)."""
+    t = state.step.astype(state.u.dtype) * h
+    mass = segment_loads(model, p, t, state.u, state.v, state.force, link_axis).mass
+    mat = scaled_material(p)
+    k1 = mat.p1_N_per_m + mat.p4_per_m * jnp.maximum(state.force, 0.0)
+    f_maxwell = state.force - k1 * state.strain
+    elastic = model.segment_links * (0.5 * k1 * state.strain**2 + 0.5 * f_maxwell**2 / mat.p2_N_per_m)
+    kinetic = 0.5 * mass * state.v**2
+    return {"kinetic_J": jnp.sum(kinetic, axis=link_axis), "elastic_J": jnp.sum(elastic, axis=link_axis)}
+
+
+def advance(model: ChainModel, cfg: StepperConfig, p: ModelParams, state: ChainState,
+            first_sample, blocks: int) -> tuple[ChainState, dict[str, jax.Array]]:
+    """Advance by ``blocks`` sensor samples; traceable and jit-able in ``p`` and ``state``.
+
+    Args:
+        p: parameters with leaves of shape (B,) or scalars.
+        state: the state at sample ``first_sample`` (a traced int is fine).
+        blocks: samples to add (a multiple of cfg.field_every when fields are on).
+
+    Returns:
+        (state, outputs): the :func:`record` channels, each (blocks, B); with
+        fields, 'force_N' and 'speed_field_m_s' of shape (blocks/field_every, n, B).
+    """
+    sos = logger_filter(model.rig.sample_rate_hz, cfg.dt_s)
+    h, M = cfg.dt_s, cfg.steps_per_sample
+
+    def one_step(st, _):
+        return chain_step(model, cfg, sos, p, st), None
+
+    def one_sample(st, k):
+        st, _ = jax.lax.scan(one_step, st, None, length=M)
+        st = _check_finite(st, k + 1, cfg.link_axis)
+        return st, record(model, p, st, h, cfg.link_axis)
+
+    samples = jnp.asarray(first_sample, jnp.int32) + jnp.arange(blocks, dtype=jnp.int32)
+    if not cfg.field_every:
+        return jax.lax.scan(one_sample, state, samples)
+
+    def one_frame(st, ks):
+        st, rec = jax.lax.scan(one_sample, st, ks)
+        return st, (rec, st.force, st.v)
+
+    state, (recs, forces, speeds) = jax.lax.scan(one_frame, state, samples.reshape(-1, cfg.field_every))
+    recs = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
+    return state, {**recs, "force_N": forces, "speed_field_m_s": speeds}

@@ -1,0 +1,16 @@
+"""Shared fixtures: the example datasets (when ../shared is beside the clone) and small models."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    if not (SHARED_DATA / "rig-baseline" / "dataset.toml").exists():
+        pytest.skip("../shared/data is not beside this clone")
+    return SHARED_DATA
