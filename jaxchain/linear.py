@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .drive import polygon_motion
 from .layout import section_properties
 from .material import COMPRESSION_RAMP_M, COMPRESSION_TANGENT, tangent_scale
 from .model import GRAVITY_M_S2, ChainModel
@@ -25,7 +24,13 @@ def _scalar_params(p: ModelParams, variant: int = 0) -> ModelParams:
                                                   if np.ndim(x) else float(x)), p)
 
 
-def _static_strain(force: np.ndarray, p1: float, p4: float) -> np.ndarray:
+def _batched_params(p: ModelParams) -> tuple[ModelParams, int]:
+    """Leaves as float64 arrays of shape (B,)."""
+    batch = max([int(np.size(x)) for x in jax.tree_util.tree_leaves(p)] + [1])
+    return jax.tree_util.tree_map(lambda x: np.broadcast_to(np.ravel(np.asarray(x, float)), (batch,)), p), batch
+
+
+def _static_strain(force: np.ndarray, p1, p4) -> np.ndarray:
     """Per-link Δq of an element carrying ``force`` with the Maxwell arm relaxed (F = k1·E)."""
     tension = force >= 0
     e = np.where(tension, force / (p1 + p4 * np.maximum(force, 0.0)), force / p1)
@@ -35,62 +40,62 @@ def _static_strain(force: np.ndarray, p1: float, p4: float) -> np.ndarray:
     return np.where(tension, e, np.minimum(dq_comp, 0.0))
 
 
-def steady_state(model: ChainModel, p: ModelParams, variant: int = 0, iterations: int = 60):
-    """The steady sliding state at nominal speed (quasi-static, Maxwell arms relaxed).
+def steady_states(model: ChainModel, p: ModelParams, iterations: int = 60) -> dict[str, np.ndarray]:
+    """The steady sliding state at nominal speed of every variant (quasi-static, Maxwell arms relaxed).
 
     Tension rises from the drive outlet along the loop by the friction of every
     segment, μ(v_n, w)·N with the discrete capstan term T̄·P/R in slide bends;
-    the outlet tension is set so that the closed ring's total stretch vanishes
-    (the stretch of the tight strand is taken up by compression of the slack
-    strand).
+    the outlet tension is set (by bisection) so that the closed ring's total
+    stretch vanishes: the stretch of the tight strand is taken up by
+    compression of the slack strand.
 
     Returns:
-        dict with 'position_m' (n,) segment loop positions (reference motion at
-        t = 0 shifted so segment 0 sits at the outlet), 'force_N' (n,) element
-        forces, 'dq_m' (n,) per-link deformations, 'mass_kg' (n,), 'outlet_force_N'.
+        dict with 'position_m' (n,) segment positions from the drive outlet,
+        'force_N' (n, B) element forces (element i joins segments i and i+1),
+        'dq_m' (n, B) per-link deformations, 'mass_kg' (n, B), 'outlet_force_N' (B,),
+        'drive_weight' (n,).
     """
-    q = _scalar_params(p, variant)
-    P, n, K = model.pitch_m, model.segments, model.segment_links
+    q, batch = _batched_params(p)
+    P, n = model.pitch_m, model.segments
     s = (np.arange(n) + 0.5) * P  # segment centres from the outlet
     bc = {k: np.broadcast_to(np.asarray(v, float), s.shape)
           for k, v in section_properties(model.layout, jnp.asarray(s)).items()}
     load_per_m = q.run.load_kg * GRAVITY_M_S2 / model.rig.carry_length_m
-    mass = model.mass_kg + bc["goods"] * q.run.load_kg * model.goods_per_kg_load
+    mass = model.mass_kg + bc["goods"][:, None] * (q.run.load_kg * model.goods_per_kg_load)[None, :]
     mu = q.friction.mu0 + q.friction.G_s_per_m * q.run.speed_m_s + q.friction.H_m_per_N * load_per_m
-    weight = bc["rail"] * mass * GRAVITY_M_S2
+    weight = bc["rail"][:, None] * mass * GRAVITY_M_S2
     held = bc["drive"] > 0.5
-    s1 = q.stiffness_scale
+    p1 = q.material.p1_N_per_m * q.stiffness_scale
+    p4 = q.material.p4_per_m * q.stiffness_scale
 
     def profile(outlet):
-        f = np.empty(n)
+        f = np.empty((n, batch))
         prev = outlet
         for i in range(n):
-            # element i lies between segment i and i+1; segment i+1 adds its friction
-            j = (i + 1) % n
-            if held[j]:
-                f[i] = prev
-                continue
-            pressing = max(prev, 0.0)
-            f[i] = prev + mu * (weight[j] + bc["slide_curvature_per_m"][j] * P * pressing) + bc["brake_N_per_m"][j] * P
-            prev = f[i]
+            j = (i + 1) % n  # segment i+1 adds its friction to element i
+            if not held[j]:
+                pressing = np.maximum(prev, 0.0)
+                prev = prev + mu * (weight[j] + bc["slide_curvature_per_m"][j] * P * pressing) \
+                    + bc["brake_N_per_m"][j] * P
+            f[i] = prev
         return f
 
-    def stretch(outlet):
-        f = profile(outlet)
-        return np.sum(_static_strain(f, q.material.p1_N_per_m * s1, q.material.p4_per_m * s1)), f
-
-    lo, hi = -1e4, 0.0
+    lo, hi = np.full(batch, -1e4), np.zeros(batch)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        if stretch(mid)[0] > 0:
-            hi = mid
-        else:
-            lo = mid
+        stretched = np.sum(_static_strain(profile(mid), p1, p4), axis=0) > 0
+        hi = np.where(stretched, mid, hi)
+        lo = np.where(stretched, lo, mid)
     outlet = 0.5 * (lo + hi)
-    f = stretch(outlet)[1]
-    dq = _static_strain(f, q.material.p1_N_per_m * s1, q.material.p4_per_m * s1)
-    return {"position_m": s, "force_N": f, "dq_m": dq, "mass_kg": mass, "outlet_force_N": outlet,
-            "drive_weight": bc["drive"]}
+    f = profile(outlet)
+    return {"position_m": s, "force_N": f, "dq_m": _static_strain(f, p1, p4), "mass_kg": mass,
+            "outlet_force_N": outlet, "drive_weight": bc["drive"]}
+
+
+def steady_state(model: ChainModel, p: ModelParams, variant: int = 0) -> dict[str, np.ndarray]:
+    """:func:`steady_states` of one variant: arrays of shape (n,)."""
+    st = steady_states(model, _scalar_params(p, variant))
+    return {k: (v[:, 0] if np.ndim(v) == 2 else (v[0] if k == "outlet_force_N" else v)) for k, v in st.items()}
 
 
 def stiffness_matrix(model: ChainModel, p: ModelParams, state: dict, variant: int = 0) -> np.ndarray:
@@ -142,17 +147,12 @@ def highest_angular_frequency(model: ChainModel, p: ModelParams) -> float:
     tight for a uniform chain, whose alternating mode has ω² = 4k/m.
     """
     check_finite_params(p)
-    leaves = jax.tree_util.tree_leaves(p)
-    batch = max([int(np.size(x)) for x in leaves] + [1])
-    omega = 0.0
-    for b in range(batch):
-        q = _scalar_params(p, b)
-        peak = 1.5 * max(float(np.max(steady_state(model, q)["force_N"])), 0.0) + 20.0
-        m, s1 = q.material, q.stiffness_scale
-        k = s1 * (m.p1_N_per_m + m.p2_N_per_m + m.p4_per_m * peak) / model.segment_links
-        w2 = (4.0 * k + model.segment_links * q.drive.k_D_N_per_m) / model.mass_kg
-        omega = max(omega, float(np.sqrt(w2)))
-    return omega
+    q, _ = _batched_params(p)
+    peak = 1.5 * np.maximum(np.max(steady_states(model, p)["force_N"], axis=0), 0.0) + 20.0
+    m, s1 = q.material, q.stiffness_scale
+    k = s1 * (m.p1_N_per_m + m.p2_N_per_m + m.p4_per_m * peak) / model.segment_links
+    w2 = (4.0 * k + model.segment_links * q.drive.k_D_N_per_m) / model.mass_kg
+    return float(np.sqrt(np.max(w2)))
 
 
 def stable_step_limit(model: ChainModel, p: ModelParams) -> float:

@@ -61,22 +61,30 @@ def zener_coefficients(force, mat: ZenerParams):
     return k1, mat.p2_N_per_m, d2
 
 
+SERIES_LIMIT = 0.05
+"""Below this relaxation number x = h·k2/d2 the φ-functions use their series."""
+
+
+def _phi_series(x):
+    phi1 = 1.0 - x / 2.0 * (1.0 - x / 3.0 * (1.0 - x / 4.0 * (1.0 - x / 5.0)))
+    phi2 = 0.5 - x / 6.0 * (1.0 - x / 4.0 * (1.0 - x / 5.0 * (1.0 - x / 6.0)))
+    return phi1, phi2
+
+
 def _phi_functions(x):
     """φ1 = (1 − e^−x)/x and φ2 = (x − 1 + e^−x)/x², accurate for small x too.
 
     Below x = 0.05 a series to x⁴ (relative error < 5·10⁻¹⁰); above,
     φ1 from expm1 and φ2 = (1 − φ1)/x, which keep float32 precise.
     """
-    small = x < 0.05
-    xs = jnp.where(small, 0.05, x)  # keeps the unused branch finite (gradients)
+    small = x < SERIES_LIMIT
+    xs = jnp.where(small, SERIES_LIMIT, x)  # keeps the unused branch finite (gradients)
     phi1_exact = -jnp.expm1(-xs) / xs
-    phi1 = jnp.where(small, 1.0 - x / 2.0 * (1.0 - x / 3.0 * (1.0 - x / 4.0 * (1.0 - x / 5.0))), phi1_exact)
-    phi2 = jnp.where(small, 0.5 - x / 6.0 * (1.0 - x / 4.0 * (1.0 - x / 5.0 * (1.0 - x / 6.0))),
-                     (1.0 - phi1_exact) / xs)
-    return phi1, phi2
+    s1, s2 = _phi_series(x)
+    return jnp.where(small, s1, phi1_exact), jnp.where(small, s2, (1.0 - phi1_exact) / xs)
 
 
-def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams):
+def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps: bool = False):
     """Advance the element force over one step of length ``dt``.
 
     Exact solution of Ḟ = (k2/d2)(k1·E − F) + (k1 + k2)·Ė with the
@@ -90,13 +98,16 @@ def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams):
         strain_old, strain_new: E at the start and end of the step, m, shape (...).
         dt: step in s (scalar or broadcastable).
         mat: Zener_M parameters in SI units (leaves broadcastable to ``force``).
+        small_steps: the caller guarantees h·k2/d2 < SERIES_LIMIT (true of the
+            chain stepper, whose steps are ~10⁻⁴ s against τ ~ 0.4 s): skips the
+            exact branch, which costs an expm1 per element.
 
     Returns:
         F at the end of the step, N, shape (...).
     """
     k1, k2, d2 = zener_coefficients(force, mat)
     x = k2 / d2 * dt
-    phi1, phi2 = _phi_functions(x)
+    phi1, phi2 = _phi_series(x) if small_steps else _phi_functions(x)
     decay = 1.0 - x * phi1  # = e^{-x}
     d_strain = strain_new - strain_old
     return (

@@ -23,7 +23,7 @@ from .model import ChainModel, build_model
 from .params import ModelParams, ParameterSet, load_params
 from .rig import Rig, Run, load_rig
 from .sensor import logger_filter
-from .stepper import ChainState, StepperConfig, advance, initial_state, record, energies
+from .stepper import StepperConfig, advance, energies, initial_state, record, relaxation_is_small
 
 CHUNK_S = 2.0
 """Simulated time per compiled chunk, s."""
@@ -144,7 +144,7 @@ def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, che
         chunk = max(field_every, chunk // field_every * field_every)
     ax = 1 if B < SMALL_BATCH else 0
     cfg = StepperConfig(dt_s=h, steps_per_sample=M, field_every=field_every, energy=energy,
-                        link_axis=ax)
+                        link_axis=ax, small_relaxation=relaxation_is_small(p, h))
     pb = broadcast_params(p, B, dtype, ax)
     sections = logger_filter(fs, h).shape[0]
     state = initial_state(model, B, sections, dtype, ax)

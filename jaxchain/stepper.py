@@ -30,7 +30,7 @@ import numpy as np
 
 from .drive import polygon_motion, reference_speed, reference_travel
 from .layout import section_properties
-from .material import elastic_strain, zener_step
+from .material import SERIES_LIMIT, elastic_strain, zener_step
 from .model import FRICTION_REG_SPEED_M_S, GRAVITY_M_S2, ChainModel
 from .params import ModelParams, ZenerParams
 from .sensor import filter_step, logger_filter
@@ -45,6 +45,8 @@ class StepperConfig:
         steps_per_sample: integration steps per sensor sample.
         field_every: record the full force/speed fields every this many samples (0: never).
         energy: accumulate the work of drive, friction and dampers (diagnostics).
+        small_relaxation: h·k2/d2 < material.SERIES_LIMIT for every variant (the Zener
+            update may use its series alone; see :func:`relaxation_is_small`).
         link_axis: axis of the links in the state arrays: 0 for (segments, variants),
             fastest for many variants (the per-link work vectorises across them);
             1 for (variants, segments), fastest for a few.
@@ -55,6 +57,7 @@ class StepperConfig:
     field_every: int = 0
     energy: bool = False
     link_axis: int = 0
+    small_relaxation: bool = False
 
 
 class ChainState(NamedTuple):
@@ -89,6 +92,14 @@ def initial_state(model: ChainModel, batch: int, sections: int, dtype, link_axis
     minus = -jnp.ones((batch,), jnp.int32)
     return ChainState(z, z, z, z, jnp.zeros((sections, 2, batch), dtype), jnp.zeros((batch,), dtype),
                       jnp.zeros((), jnp.int32), minus, minus, jnp.zeros((3, batch), dtype))
+
+
+def relaxation_is_small(p: ModelParams, dt_s: float) -> bool:
+    """Whether h·k2/d2 < SERIES_LIMIT for all variants (d2 ≥ p3 since F⁺ ≥ 0, p5 ≥ 0)."""
+    m = p.material
+    x = dt_s * np.asarray(m.p2_N_per_m, float) * np.asarray(p.stiffness_scale, float) / np.asarray(m.p3_Ns_per_m, float)
+    return bool(np.all(np.asarray(m.p3_Ns_per_m) > 0) and np.all(np.asarray(m.p5_s_per_m) >= 0)
+                and np.all(x < SERIES_LIMIT))
 
 
 def scaled_material(p: ModelParams) -> ZenerParams:
@@ -163,7 +174,7 @@ def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelP
     dq = (jnp.take(u_new, model.next_index, axis=ax) - u_new) / model.segment_links
     strain_new = elastic_strain(dq)
     mat = scaled_material(p)
-    force_new = zener_step(state.force, state.strain, strain_new, h, mat)
+    force_new = zener_step(state.force, state.strain, strain_new, h, mat, cfg.small_relaxation)
     tr = model.tracked
     filt, accel = filter_step(sos, state.filt, jnp.take(dv, tr, axis=ax) / h)
     work = state.work

@@ -1,0 +1,196 @@
+"""Thousands of variants in one compiled computation, metrics per variant as a DataFrame.
+
+A variant table (one row per variant, columns named after parameters, see
+:data:`VARIANT_COLUMNS`) is turned into one parameter pytree with leaves of
+shape (B,); :mod:`jaxchain.engine` runs it in chunks over all devices, and the
+records are reduced to metrics after run-in and Welch spectra on the host.
+Variants that diverge are flagged (``diverged``, ``diverged_at_s``) and their
+metrics are NaN; the others are unaffected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from scipy import signal
+from tqdm.auto import tqdm
+
+from .drive import meshing_frequency
+from .engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
+from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel, build_model
+from .params import DriveParams, FrictionParams, ModelParams, ParameterSet, RunConditions, ZenerParams, load_params
+from .rig import Rig, load_rig
+from .sensor import logger_filter
+from .simulate import CHUNK_S, choose_time_step
+from .stepper import StepperConfig, relaxation_is_small
+
+VARIANT_COLUMNS = {
+    "speed_m_s": "nominal conveying speed, m/s",
+    "load_kg": "goods mass on the carry strand, kg",
+    "teeth": "drive sprocket teeth (a real number is allowed)",
+    "rail": "slide rail: takes μ0, G, H from the parameter set",
+    "mu0": "friction coefficient at rest, 1",
+    "G_s_per_m": "friction gradient, s/m",
+    "H_m_per_N": "friction load coefficient, m/N",
+    "p1_N_per_mm": "Zener_M p1, N/mm", "p2_N_per_mm": "Zener_M p2, N/mm", "p3_Ns_per_mm": "Zener_M p3, N·s/mm",
+    "p4_per_mm": "Zener_M p4, 1/mm", "p5_s_per_mm": "Zener_M p5, s/mm",
+    "stiffness_scale": "multiplies p1, p2, p4",
+    "k_D_N_per_m": "drive coupling stiffness, N/m", "c_D_Ns_per_m": "drive coupling damping, N·s/m",
+}
+"""Columns a variant table may have (any subset); the rest comes from the base run and parameters."""
+
+HARMONICS = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class EnsembleResult:
+    """Metrics per variant and their spectra.
+
+    Attributes:
+        metrics: one row per variant: the variant's columns, then
+            accel_rms_m_s2, accel_p2p_m_s2, speed_std_m_s, peak_inlet_force_N,
+            mean_inlet_force_N, mean_drive_force_N, dominant_frequency_Hz,
+            meshing_frequency_Hz, meshing_amp_h1_m_s2 … (RMS amplitude of the
+            line at k·f_z), diverged, diverged_at_s.
+        frequency_Hz: spectrum frequencies, shape (F,).
+        psd: acceleration PSD after run-in, (m/s²)²/Hz, shape (B, F), row i = variant i.
+        dt_s: the common integration step.
+    """
+
+    metrics: pd.DataFrame
+    frequency_Hz: np.ndarray
+    psd: np.ndarray
+    dt_s: float
+
+
+def variant_params(pset: ParameterSet, base: dict, variants: pd.DataFrame) -> ModelParams:
+    """A parameter pytree with leaves of shape (B,) from a variant table over a base run."""
+    unknown = [c for c in variants.columns if c not in VARIANT_COLUMNS]
+    if unknown:
+        raise ValueError(f"unknown variant column(s) {unknown}; known: {sorted(VARIANT_COLUMNS)}")
+    B = len(variants)
+
+    def col(name, default):
+        v = variants[name].to_numpy(dtype=float) if name in variants else np.full(B, float(default))
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"variant column {name!r} has non-finite values")
+        return v
+
+    rails = variants["rail"].astype(str).to_numpy() if "rail" in variants else np.full(B, base["rail"])
+    missing = sorted(set(rails) - set(pset.friction))
+    if missing:
+        raise ValueError(f"rail(s) {missing} have no friction parameters (have {sorted(pset.friction)})")
+    per_rail = {k: np.array([float(getattr(pset.friction[r], k)) for r in rails]) for k in ("mu0", "G_s_per_m", "H_m_per_N")}
+    paper = pset.material.to_paper_units()
+    mat = ZenerParams.from_paper_units(*(col(k, paper[k]) for k in paper))
+    return ModelParams(
+        material=mat,
+        friction=FrictionParams(*(variants[k].to_numpy(float) if k in variants else per_rail[k]
+                                  for k in ("mu0", "G_s_per_m", "H_m_per_N"))),
+        drive=DriveParams(col("k_D_N_per_m", pset.drive.k_D_N_per_m), col("c_D_Ns_per_m", pset.drive.c_D_Ns_per_m)),
+        run=RunConditions(col("speed_m_s", base["speed_m_s"]), col("load_kg", base["load_kg"]), col("teeth", base["teeth"])),
+        stiffness_scale=col("stiffness_scale", 1.0),
+    )
+
+
+def record_metrics(records: dict[str, np.ndarray], speed_m_s: np.ndarray, pitch_m: float, fs: float,
+                   run_in_s: float, segment_s: float = 8.192) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
+    """Metrics and Welch PSD of records shaped (samples, B) after run-in."""
+    start = min(int(round(run_in_s * fs)), records["accel_m_s2"].shape[0] // 2)
+    a = records["accel_m_s2"][start:].astype(float)
+    nper = min(a.shape[0], int(round(segment_s * fs)))
+    freq, psd = signal.welch(a, fs=fs, nperseg=nper, axis=0)
+    psd = psd.T  # (B, F)
+    df_f = freq[1] - freq[0]
+    band = (freq >= 0.5) & (freq <= min(100.0, fs / 2))
+    inlet = records["inlet_force_N"][start:]
+    out = {
+        "accel_rms_m_s2": a.std(axis=0),
+        "accel_p2p_m_s2": a.max(axis=0) - a.min(axis=0),
+        "speed_std_m_s": records["speed_m_s"][start:].std(axis=0),
+        "peak_inlet_force_N": inlet.max(axis=0),
+        "mean_inlet_force_N": inlet.mean(axis=0),
+        "mean_drive_force_N": records["drive_force_N"][start:].mean(axis=0),
+        "dominant_frequency_Hz": freq[band][np.argmax(psd[:, band], axis=1)],
+    }
+    fz = np.asarray(meshing_frequency(speed_m_s, pitch_m), float)
+    out["meshing_frequency_Hz"] = fz
+    for k in range(1, HARMONICS + 1):
+        # RMS amplitude of the line: PSD summed over ±2 bins around k·f_z
+        centre = np.rint(k * fz / df_f).astype(int)
+        idx = np.clip(centre[:, None] + np.arange(-2, 3)[None, :], 0, len(freq) - 1)
+        out[f"meshing_amp_h{k}_m_s2"] = np.sqrt(np.take_along_axis(psd, idx, axis=1).sum(axis=1) * df_f)
+    return pd.DataFrame(out), freq, psd
+
+
+def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in_s: float = 20.0,
+                 float64: bool = False, chunk: int = DEFAULT_CHUNK, devices=None, progress: bool = True,
+                 dt_s: float | None = None) -> EnsembleResult:
+    """Simulate B variants (leaves of ``p`` shaped (B,)) and reduce them to metrics.
+
+    The records never leave the device chunk by chunk in time: each 2 s slice
+    of all chunks is one compiled call, sharded over ``devices`` (default: all).
+    """
+    with jax.enable_x64(bool(float64)):
+        dtype = jnp.float64 if float64 else jnp.float32
+        leaves = jax.tree_util.tree_leaves(p)
+        B = max(int(np.size(x)) for x in leaves)
+        h, M, _ = choose_time_step(model, p, dt_s)
+        mesh = variant_mesh(devices)
+        c, C = chunk_layout(B, chunk, mesh.devices.size)
+        cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=relaxation_is_small(p, h))
+        fs = model.rig.sample_rate_hz
+        samples = int(round(duration_s * fs))
+        slice_samples = max(1, int(round(CHUNK_S * fs)))
+        pc = to_chunks(p, c, C, dtype)
+        state = initial_chunks(model, c, C, logger_filter(fs, h).shape[0], dtype)
+        step = chunked_advance(model, cfg, slice_samples, mesh)
+        pieces: dict[str, list] = {}
+        done = 1
+        bar = tqdm(total=samples, initial=1, unit="sample", desc=f"ensemble of {B}", disable=not progress, leave=False)
+        while done < samples:
+            state, out = step(pc, state, jnp.asarray(done - 1, jnp.int32))
+            for k, v in out.items():
+                pieces.setdefault(k, []).append(np.asarray(v))  # (C, slice, c)
+            done += slice_samples
+            bar.update(min(slice_samples, samples - bar.n))
+        bar.close()
+        rec = {k: np.concatenate(v, axis=1).transpose(1, 0, 2).reshape(-1, C * c)[: samples - 1, :B]
+               for k, v in pieces.items()}
+        first_bad = np.asarray(state.first_bad).reshape(-1)[:B]
+    speed = np.broadcast_to(np.ravel(np.asarray(p.run.speed_m_s, float)), (B,))
+    metrics, freq, psd = record_metrics(rec, speed, model.rig.pitch_m, fs, run_in_s)
+    bad = first_bad >= 0
+    metrics.loc[bad, metrics.columns] = np.nan
+    psd[bad] = np.nan
+    metrics["diverged"] = bad
+    metrics["diverged_at_s"] = np.where(bad, first_bad / fs, np.nan)
+    return EnsembleResult(metrics, freq, psd, h)
+
+
+def ensemble(variants: pd.DataFrame, rig: Rig | str | None = None, params: ParameterSet | str | None = None, *,
+             speed_m_s: float = 0.22, load_kg: float = 50.0, rail: str | None = None, teeth: float | None = None,
+             duration_s: float = 60.0, run_in_s: float = 20.0, segment_links: int = RECOMMENDED_SEGMENT_LINKS,
+             float64: bool = False, chunk: int = DEFAULT_CHUNK, progress: bool = True) -> EnsembleResult:
+    """Simulate every row of ``variants`` (columns: :data:`VARIANT_COLUMNS`) over a base run.
+
+    Returns:
+        :class:`EnsembleResult`: ``metrics`` has the variant table's columns first.
+    """
+    rig_obj = rig if isinstance(rig, Rig) else load_rig(rig)
+    pset = params if isinstance(params, ParameterSet) else load_params(params)
+    base = {"speed_m_s": speed_m_s, "load_kg": load_kg, "rail": rail or next(iter(pset.friction)),
+            "teeth": teeth if teeth is not None else rig_obj.teeth}
+    variants = variants.reset_index(drop=True)
+    p = variant_params(pset, base, variants)
+    from .simulate import cached_model
+
+    res = run_ensemble(cached_model(rig_obj, segment_links), p, duration_s, run_in_s=run_in_s, float64=float64,
+                       chunk=chunk, progress=progress)
+    metrics = pd.concat([variants, res.metrics], axis=1)
+    return dataclasses.replace(res, metrics=metrics)

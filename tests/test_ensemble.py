@@ -1,0 +1,136 @@
+"""Ensembles: a variant in a batch is the same run as alone; bad variants are flagged; sweeps resume;
+several devices give the same results as one."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxchain import ZenerParams, build_model, load_params, load_rig
+from jaxchain.ensemble import ensemble, run_ensemble, variant_params
+from jaxchain.simulate import run_model
+from jaxchain.sweep import run_sweep
+
+RIG = load_rig()
+PSET = load_params()
+BASE = {"speed_m_s": 0.15, "load_kg": 20.0, "rail": "A", "teeth": 12}
+
+
+def test_variant_in_batch_equals_single_run():
+    variants = pd.DataFrame({"speed_m_s": [0.1, 0.15, 0.2], "teeth": [12, 8, 16]})
+    res = ensemble(variants, speed_m_s=0.15, load_kg=20.0, rail="A", duration_s=4.0, run_in_s=2.0,
+                   segment_links=10, progress=False)
+    single = run_model(build_model(RIG, 10), PSET.for_run(0.15, 20.0, "A", 8), 4.0, dt_s=res.dt_s,
+                       progress=False).record
+    late = single[single.time_s >= 2.0]
+    row = res.metrics.iloc[1]
+    assert row.accel_rms_m_s2 == pytest.approx(late.accel_m_s2.std(), rel=1e-3)
+    assert row.mean_drive_force_N == pytest.approx(late.drive_force_N.mean(), rel=1e-4)
+    assert row.meshing_frequency_Hz == pytest.approx(0.15 / RIG.pitch_m)
+    assert res.psd.shape[0] == 3 and not res.metrics.diverged.any()
+
+
+def test_diverging_variant_is_flagged_and_others_untouched():
+    model = build_model(RIG, 10)
+    rows = pd.DataFrame({"p3_Ns_per_mm": [1000.0, -25.0, 1000.0], "speed_m_s": [0.1, 0.1, 0.2]})
+    res = run_ensemble(model, variant_params(PSET, BASE, rows), 3.0, run_in_s=1.0, progress=False)
+    assert list(res.metrics.diverged) == [False, True, False]
+    assert np.isnan(res.metrics.accel_rms_m_s2[1]) and 0 < res.metrics.diverged_at_s[1] < 3.0
+    alone = run_ensemble(model, variant_params(PSET, BASE, rows.iloc[[0, 2]]), 3.0, run_in_s=1.0,
+                         progress=False, dt_s=res.dt_s)
+    np.testing.assert_allclose(res.metrics.accel_rms_m_s2[[0, 2]], alone.metrics.accel_rms_m_s2, rtol=1e-5)
+
+
+def test_new_parameter_values_do_not_recompile(monkeypatch):
+    import jaxchain.engine as engine
+
+    traces = []
+    original = engine.advance
+    monkeypatch.setattr(engine, "advance", lambda *a, **k: traces.append(1) or original(*a, **k))
+    model = build_model(RIG, 10)
+    first = run_ensemble(model, variant_params(PSET, BASE, pd.DataFrame({"speed_m_s": [0.1, 0.2]})), 2.5,
+                         run_in_s=1.0, progress=False, chunk=2)
+    traced = len(traces)
+    rows = pd.DataFrame({"speed_m_s": [0.12, 0.22], "mu0": [0.15, 0.3], "stiffness_scale": [0.9, 1.1],
+                         "teeth": [9.0, 14.0]})
+    run_ensemble(model, variant_params(PSET, BASE, rows), 2.5, run_in_s=1.0, progress=False, chunk=2,
+                 dt_s=first.dt_s)
+    assert traced >= 1 and len(traces) == traced  # same shapes, new values: no new trace
+
+
+_DEVICE_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, pandas as pd
+    from jaxchain.ensemble import ensemble
+    v = pd.DataFrame({"speed_m_s": [0.08, 0.12, 0.16, 0.2, 0.24, 0.28]})
+    r = ensemble(v, duration_s=3.0, run_in_s=1.5, segment_links=10, chunk=2, progress=False)
+    json.dump({"devices": len(jax.devices()), "rms": r.metrics.accel_rms_m_s2.tolist(),
+               "drive": r.metrics.mean_drive_force_N.tolist()}, sys.stdout)
+""")
+
+
+def _run_devices(n: int) -> dict:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", _DEVICE_SCRIPT], env=env, capture_output=True, text=True,
+                         timeout=600, check=True)
+    return json.loads(out.stdout)
+
+
+def test_two_devices_give_the_same_results_as_one():
+    one, two = _run_devices(1), _run_devices(2)
+    assert one["devices"] == 1 and two["devices"] == 2
+    np.testing.assert_allclose(two["rms"], one["rms"], rtol=1e-5)
+    np.testing.assert_allclose(two["drive"], one["drive"], rtol=1e-5)
+
+
+SWEEP = """
+[run]
+duration_s = 3.0
+run_in_s = 1.5
+segment_links = 10
+chunk_variants = 4
+[grid]
+speed_m_s = { start = 0.05, stop = 0.3, num = 8 }
+teeth = [8, 16]
+"""
+
+
+def test_sweep_resumes_after_kill_without_recomputing(tmp_path):
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text(SWEEP)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxchain.cli", "sweep", str(cfg), "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = out / "chunks" / "chunk_00000.parquet"
+    deadline = time.time() + 300
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert first.exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert 1 <= len(manifest["done"]) < 4
+    stamps = {i: (out / "chunks" / f"chunk_{i:05d}.parquet").stat().st_mtime_ns for i in manifest["done"]}
+    resumed = run_sweep(cfg, out, progress=False)
+    for i, stamp in stamps.items():  # finished chunks were not recomputed
+        assert (out / "chunks" / f"chunk_{i:05d}.parquet").stat().st_mtime_ns == stamp
+    fresh = run_sweep(cfg, tmp_path / "fresh", progress=False)
+    assert len(resumed) == 16
+    pd.testing.assert_frame_equal(resumed, fresh)
+
+
+def test_sweep_refuses_a_changed_config_in_the_same_folder(tmp_path):
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text(SWEEP.replace("num = 8", "num = 2"))
+    run_sweep(cfg, tmp_path / "out", progress=False)
+    cfg.write_text(SWEEP.replace("num = 8", "num = 3"))
+    with pytest.raises(RuntimeError, match="different config"):
+        run_sweep(cfg, tmp_path / "out", progress=False)
