@@ -69,7 +69,7 @@ def _subcommand_registrars():
     """Modules that add their own subcommands (each has ``register(subparsers)``)."""
     import importlib
 
-    names = ["jaxchain.sweep", "fitting.cli_hysteresis", "jaxchain.bench"]
+    names = ["jaxchain.sweep", "fitting.cli_hysteresis", "fitting.cli_friction", "jaxchain.bench"]
     mods = []
     for n in names:
         try:

@@ -1,0 +1,68 @@
+"""``jaxchain fit-friction DIR --out OUT``: the friction characteristic of each rail from the runs' spectra."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def material_from_hysteresis_fit(path: Path):
+    """ZenerParams from a hysteresis_fit.json (values in the paper's units)."""
+    from jaxchain.errors import DatasetError
+    from jaxchain.params import ZenerParams
+
+    try:
+        doc = json.loads(Path(path).read_text())
+        p = doc["params"]
+        return ZenerParams.from_paper_units(*(float(p[k]["value"]) for k in ("p1", "p2", "p3", "p4", "p5")))
+    except FileNotFoundError:
+        raise DatasetError(path, None, "file not found") from None
+    except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
+        raise DatasetError(path, "params", f"expected a hysteresis_fit.json with params p1…p5 ({exc})") from None
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fit-friction", help="fit μ0, G, H of each rail to the runs' acceleration spectra",
+                       description=__doc__)
+    p.add_argument("dataset", type=Path, help="dataset folder with runs.csv, runs/ and friction.csv")
+    p.add_argument("--out", type=Path, required=True, help="output folder (friction_fit.json, figures)")
+    p.add_argument("--hysteresis-fit", type=Path, default=None, help="hysteresis_fit.json for the material")
+    p.add_argument("--params", type=Path, default=None, help="params.toml for material and drive (default: built-in)")
+    p.add_argument("--segment-links", type=int, default=4, help="links per segment of the model (default 4)")
+    p.add_argument("--rails", nargs="*", default=None, help="rails to fit (default: all)")
+    p.add_argument("--run-in", type=float, default=20.0, help="run-in left out of the spectra, s")
+    p.add_argument("--starts", type=int, default=4, help="starts of the gradient fit, run at once")
+    p.add_argument("--iterations", type=int, default=8, help="Levenberg–Marquardt iterations")
+    p.add_argument("--prior-weight", type=float, default=0.0, help="weight of friction.csv as a prior")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from jaxchain.io import save_figure_atomic, write_json_atomic
+    from jaxchain.params import load_params
+    from jaxchain.rig import load_dataset
+    from jaxchain.simulate import cached_model
+
+    from .friction import fit_friction, friction_figures
+
+    ds = load_dataset(args.dataset)  # validate everything before anything is written
+    pset = load_params(args.params)
+    material = material_from_hysteresis_fit(args.hysteresis_fit) if args.hysteresis_fit else pset.material
+    model = cached_model(ds.rig, args.segment_links)
+    args.out.mkdir(parents=True, exist_ok=True)
+    fit = fit_friction(ds, material, pset.drive, model, rails=args.rails, run_in_s=args.run_in, starts=args.starts,
+                       iterations=args.iterations, prior_weight=args.prior_weight, state_dir=args.out)
+    write_json_atomic(fit.to_json(), args.out / "friction_fit.json")
+    fig_s, fig_m = friction_figures(fit, ds)
+    save_figure_atomic(fig_s, args.out / "friction_spectra.png")
+    save_figure_atomic(fig_m, args.out / "friction_mu.png")
+    for rail, r in fit.rails.items():
+        print(f"rail {rail}: μ0 = {r['mu0']:.4f} ± {r['std']['mu0']:.4f}, G = {r['G_s_per_m']:.4f} ± "
+              f"{r['std']['G_s_per_m']:.4f} s/m, H = {r['H_m_per_N']:.3g} m/N  ({r['method']}, {fit.seconds[rail]:.0f} s)")
+    e = fit.spectral_error_db
+    print(f"spectral error: {e['before']:.2f} dB with friction.csv, {e['after']:.2f} dB fitted; "
+          f"wrote {args.out / 'friction_fit.json'}")
+    for f in args.out.glob(".friction_*_state.json"):  # a finished fit needs no resume state
+        f.unlink()
+    return 0
