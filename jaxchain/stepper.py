@@ -47,6 +47,8 @@ class StepperConfig:
         energy: accumulate the work of drive, friction and dampers (diagnostics).
         small_relaxation: h·k2/d2 < material.SERIES_LIMIT for every variant (the Zener
             update may use its series alone; see :func:`relaxation_is_small`).
+        checkpoint_samples: recompute each sample's steps in reverse-mode autodiff
+            (``jax.checkpoint``) instead of storing them: memory per sample, not per step.
         link_axis: axis of the links in the state arrays: 0 for (segments, variants),
             fastest for many variants (the per-link work vectorises across them);
             1 for (variants, segments), fastest for a few.
@@ -58,6 +60,7 @@ class StepperConfig:
     energy: bool = False
     link_axis: int = 0
     small_relaxation: bool = False
+    checkpoint_samples: bool = False
 
 
 class ChainState(NamedTuple):
@@ -262,6 +265,8 @@ def advance(model: ChainModel, cfg: StepperConfig, p: ModelParams, state: ChainS
         st = _check_finite(st, k + 1, cfg.link_axis)
         return st, record(model, p, st, h, cfg.link_axis)
 
+    if cfg.checkpoint_samples:
+        one_sample = jax.checkpoint(one_sample)
     samples = jnp.asarray(first_sample, jnp.int32) + jnp.arange(blocks, dtype=jnp.int32)
     if not cfg.field_every:
         return jax.lax.scan(one_sample, state, samples)
