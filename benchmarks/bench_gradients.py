@@ -20,9 +20,8 @@ import json, resource, sys, time, dataclasses
 import jax, jax.numpy as jnp
 from jaxchain import build_model, load_params, load_rig
 from jaxchain.params import FrictionParams
-from jaxchain.sensor import logger_filter
 from jaxchain.simulate import choose_time_step
-from jaxchain.stepper import StepperConfig, advance, initial_state
+from jaxchain.stepper import StepperConfig, simulate_records
 from fitting.spectra import welch_psd
 mode, duration, K = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 model = build_model(load_rig(), K)
@@ -33,8 +32,7 @@ def loss(theta, checkpoint=False):
     p = dataclasses.replace(base, friction=FrictionParams(theta[0], theta[1], theta[2]))
     p = jax.tree_util.tree_map(lambda x: jnp.reshape(jnp.asarray(x, jnp.float32), (1, 1)), p)
     cfg = StepperConfig(h, M, link_axis=1, small_relaxation=True, checkpoint_samples=checkpoint)
-    st = initial_state(model, 1, logger_filter(500.0, h).shape[0], jnp.float32, link_axis=1)
-    _, rec = advance(model, cfg, p, st, 0, samples)
+    rec = simulate_records(model, cfg, p, 1, samples, jnp.float32)
     _, psd = welch_psd(rec["accel_m_s2"][10000:], 500.0, 2048)
     return jnp.mean(10 * jnp.log10(psd + 1e-8))
 theta = jnp.array([0.18, 0.25, 2e-4], jnp.float32)

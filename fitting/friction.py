@@ -38,11 +38,10 @@ from jaxchain.io import write_json_atomic
 from jaxchain.model import ChainModel, GRAVITY_M_S2
 from jaxchain.params import DriveParams, FrictionParams, ModelParams, RunConditions, ZenerParams
 from jaxchain.rig import Dataset, Run
-from jaxchain.sensor import logger_filter
 from jaxchain.simulate import choose_time_step
-from jaxchain.stepper import StepperConfig, advance, initial_state, relaxation_is_small
+from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records
 
-from .spectra import SEGMENT_S, bin_weights, level_db, noise_floor_psd, spectral_residuals, welch_psd
+from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
 
 SCALE = np.array([0.02, 0.1, 1e-4])
 """Natural scale of (μ0, G in s/m, H in m/N) for the fit's unknowns."""
@@ -152,10 +151,7 @@ class RailSimulator:
         p = _params(self.material, self.drive, self.data.runs, theta)
         p = jax.tree_util.tree_map(lambda x: x[:, None], p)  # broadcast against (variants, segments)
         n = theta.shape[0] * len(self.data.runs)
-        sos = logger_filter(self.model.rig.sample_rate_hz, self.dt_s)
-        st = initial_state(self.model, n, sos.shape[0], theta.dtype, link_axis=1)
-        _, rec = advance(self.model, self.cfg, p, st, 0, self.samples - 1)
-        accel = jnp.concatenate([jnp.zeros((1, n), theta.dtype), rec["accel_m_s2"]])
+        accel = simulate_records(self.model, self.cfg, p, n, self.samples, theta.dtype)["accel_m_s2"]
         _, psd = welch_psd(accel[self.start:], self.model.rig.sample_rate_hz, self.segment)
         return psd.reshape(theta.shape[0], len(self.data.runs), -1)
 

@@ -11,7 +11,6 @@ metrics are NaN; the others are unaffected.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +21,7 @@ from tqdm.auto import tqdm
 
 from .drive import meshing_frequency
 from .engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
-from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel, build_model
+from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel
 from .params import DriveParams, FrictionParams, ModelParams, ParameterSet, RunConditions, ZenerParams, load_params
 from .rig import Rig, load_rig
 from .sensor import logger_filter

@@ -6,7 +6,6 @@ import matplotlib
 
 matplotlib.use("Agg")  # headless: figures are written to files or shown by notebooks
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from .spectra import acceleration_psd  # noqa: E402

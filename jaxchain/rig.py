@@ -294,7 +294,7 @@ def read_csv(file: Path, required: dict[str, str]) -> pd.DataFrame:
     df.columns = [c.strip() for c in df.columns]
     missing = [c for c in required if c not in df.columns]
     if missing:
-        raise DatasetError(file, f"header", f"missing column(s) {missing}; have {list(df.columns)}")
+        raise DatasetError(file, "header", f"missing column(s) {missing}; have {list(df.columns)}")
     if df.columns.duplicated().any():
         raise DatasetError(file, "header", f"duplicate column names {list(df.columns[df.columns.duplicated()])}")
     out = {}

@@ -278,3 +278,20 @@ def advance(model: ChainModel, cfg: StepperConfig, p: ModelParams, state: ChainS
     state, (recs, forces, speeds) = jax.lax.scan(one_frame, state, samples.reshape(-1, cfg.field_every))
     recs = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
     return state, {**recs, "force_N": forces, "speed_field_m_s": speeds}
+
+
+def simulate_records(model: ChainModel, cfg: StepperConfig, p: ModelParams, batch: int, samples: int,
+                     dtype) -> dict[str, jax.Array]:
+    """All sensor-rate channels of B variants from rest, one traceable scan (for gradients).
+
+    Args:
+        p: leaves shaped (B,) for link_axis 0, (B, 1) for link_axis 1.
+
+    Returns:
+        the :func:`record` channels, each (samples, B), the first at t = 0.
+    """
+    sos = logger_filter(model.rig.sample_rate_hz, cfg.dt_s)
+    state = initial_state(model, batch, sos.shape[0], dtype, cfg.link_axis)
+    first = record(model, p, state, cfg.dt_s, cfg.link_axis)
+    _, rec = advance(model, cfg, p, state, 0, samples - 1)
+    return {k: jnp.concatenate([first[k][None], rec[k]]) for k in rec}

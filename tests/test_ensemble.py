@@ -8,13 +8,12 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from jaxchain import ZenerParams, build_model, load_params, load_rig
+from jaxchain import build_model, load_params, load_rig
 from jaxchain.ensemble import ensemble, run_ensemble, variant_params
 from jaxchain.simulate import run_model
 from jaxchain.sweep import run_sweep

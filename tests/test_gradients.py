@@ -8,9 +8,8 @@ import numpy as np
 
 from jaxchain import build_model, load_params, load_rig
 from jaxchain.params import FrictionParams
-from jaxchain.sensor import logger_filter
 from jaxchain.simulate import choose_time_step
-from jaxchain.stepper import StepperConfig, advance, initial_state
+from jaxchain.stepper import StepperConfig, simulate_records
 
 
 def test_forward_reverse_and_finite_differences_agree():
@@ -24,8 +23,7 @@ def test_forward_reverse_and_finite_differences_agree():
             p = dataclasses.replace(base, friction=FrictionParams(theta[0], theta[1], theta[2]))
             p = jax.tree_util.tree_map(lambda x: jnp.reshape(jnp.asarray(x, jnp.float64), (1, 1)), p)
             cfg = StepperConfig(h, M, link_axis=1, small_relaxation=True, checkpoint_samples=checkpoint)
-            st = initial_state(model, 1, logger_filter(500.0, h).shape[0], jnp.float64, link_axis=1)
-            _, rec = advance(model, cfg, p, st, 0, samples)
+            rec = simulate_records(model, cfg, p, 1, samples, jnp.float64)
             return jnp.mean(rec["speed_m_s"][300:] ** 2) + 1e-4 * jnp.mean(rec["inlet_force_N"][300:])
 
         theta = jnp.array([0.18, 0.25, 2e-4])
