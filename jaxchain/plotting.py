@@ -24,7 +24,8 @@ def plot_record(record: pd.DataFrame, *, measured: pd.DataFrame | None = None, s
         matplotlib Figure with three panels.
     """
     fig, (ax_a, ax_v, ax_p) = plt.subplots(3, 1, figsize=(9, 9), constrained_layout=True)
-    if measured is not None:
+    if measured is not None:  # the same time window for both spectra
+        measured = measured[measured.time_s <= record.time_s.iloc[-1] + 1e-9]
         ax_a.plot(measured.time_s, measured.accel_m_s2, lw=0.5, color="0.6", label="measured")
     ax_a.plot(record.time_s, record.accel_m_s2, lw=0.5, label="simulated")
     ax_a.set(xlabel="time (s)", ylabel="acceleration (m/s²)", title=title or "tracked link")
