@@ -30,7 +30,7 @@ def numpy_run():
     p = two_variants()
     h, M, _ = choose_time_step(MODEL, p)
     ns = NumpyStepper(MODEL, p, h, M, np.float64)
-    samples = int(round(DURATION_S * RIG.sample_rate_hz)) - 1
+    samples = round(DURATION_S * RIG.sample_rate_hz) - 1
     state, rec = ns.advance(ns.initial_state(), samples, fields=True)
     return p, h, M, state, rec
 
@@ -48,7 +48,7 @@ def test_reference_geometry_is_the_models():
 
 def test_numpy_reference_matches_jax_stepper(numpy_run):
     """The NumPy reference (written from MODEL.md) and the JAX stepper agree to ~1e-6 in float64."""
-    p, h, M, state, rec = numpy_run
+    p, h, _, _, rec = numpy_run
     with jax.enable_x64(True):
         res = run_model(MODEL, p, DURATION_S, float64=True, field_every=10, progress=False)
     assert res.dt_s == pytest.approx(h, rel=1e-15)
@@ -65,8 +65,26 @@ def test_numpy_reference_matches_jax_stepper(numpy_run):
     assert np.all(rec["speed_m_s"][-1] > 0.1) and np.max(rec["force_N"]) > 50.0
 
 
+def test_numpy_reference_matches_jax_with_brake_and_falling_friction():
+    """A brake section and rail B (μ falls with speed), the paths the default run does not take."""
+    from jaxchain.rig import Section
+
+    layout = list(RIG.layout)
+    layout[0] = Section("straight", "return", 3.0)
+    layout.insert(1, Section("brake", "return", 0.6354, force_N=20.0))
+    model = build_model(dataclasses.replace(RIG, layout=tuple(layout)), 10)
+    assert model.layout.has_brake
+    p = load_params().for_run(0.22, 50.0, "B", 12)
+    with jax.enable_x64(True):
+        res = run_model(model, p, 0.6, float64=True, progress=False)
+    ns = NumpyStepper(model, p, res.dt_s, choose_time_step(model, p)[1], np.float64)
+    _, rec = ns.advance(ns.initial_state(), len(res.record) - 1)
+    for k in CHANNELS:
+        assert rel_err(rec[k][:, 0], res.record[k].to_numpy()[1:]) < 1e-6, k
+
+
 def test_numpy_float32_stays_close_to_float64(numpy_run):
-    p, h, M, state, rec = numpy_run
+    p, h, M, _, rec = numpy_run
     ns = NumpyStepper(MODEL, p, h, M, np.float32)
     st, rec32 = ns.advance(ns.initial_state(), rec["speed_m_s"].shape[0])
     assert st.u.dtype == np.float32 and rec32["speed_m_s"].dtype == np.float32

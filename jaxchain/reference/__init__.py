@@ -7,7 +7,9 @@
   step (variants innermost, both cores), the yardstick of ``jaxchain bench``;
   needs the optional ``numba`` (``pip install jaxchain[bench]``).
 
-Importing this package imports neither JAX nor Numba.
+The NumPy reference imports neither JAX nor Numba (the ``jaxchain`` package around
+it does import JAX); it reads models and parameters only by their attributes.
+Importing this package does not import Numba.
 """
 
 from .numpy_stepper import NumpyStepper as NumpyStepper

@@ -3,13 +3,18 @@
 The same step as :mod:`jaxchain.reference.numpy_stepper` (and
 :func:`jaxchain.stepper.chain_step`), built for speed on a CPU:
 
-- variants innermost: the state of a block of C variants is (n, C), and every
-  per-link loop runs over the C variants, so LLVM vectorises it;
-- blocks of C ≤ 64 variants that stay in cache; ``numba.prange`` spreads the
-  blocks over the cores, each block running all its steps alone (no barrier
-  per step);
+- variants innermost: the state of a block of C ≤ 64 variants is (n, C) and
+  every per-link loop runs over the C variants, so LLVM vectorises it; the
+  blocks stay in cache and ``numba.prange`` spreads them over the cores, each
+  block running all its steps alone (no barrier per step);
 - one sweep over the links per step: the force and velocity update of link i
   and the Zener update of element i − 1 share one pass;
+- for fewer variants than a SIMD register holds, links innermost instead
+  (``layout="links"``): one variant per block, pass 1 over all links, pass 2
+  over all elements, each vectorised across links;
+- every array written in a vectorised loop is read there only where it is
+  written (element forces double-buffered, ring neighbours carried or copied):
+  otherwise LLVM's run-time alias checks fail and the scalar loop runs;
 - the layout is compiled in: the kernel's source is generated for the model
   (its section boundaries and jumps become constants), as XLA folds the
   static layout into the JAX program;
@@ -17,12 +22,15 @@ The same step as :mod:`jaxchain.reference.numpy_stepper` (and
   accuracy (the Eigen/XLA one, ``tanh="rational"``, the default), and e^{−x}
   of the Zener update by a polynomial with exact range reduction, both
   vectorisable (``math.tanh``/``math.exp`` are not, without SVML);
-  ``tanh="exp"`` gives a float64-accurate tanh from the same exp,
-  ``tanh="libm"`` the scalar ``math.tanh`` (for tests);
+  ``tanh="exp"`` gives a float64-accurate tanh from the same exp (as XLA's
+  float64 tanh), ``tanh="libm"`` the scalar ``math.tanh``;
 - fastmath only where it is safe: contraction into FMAs, reciprocals, no
-  signed zeros — NaN and Inf still propagate, so the finite check works.
+  signed zeros — NaN and Inf still propagate, so the finite check works;
+  ``error_model="numpy"`` (no ZeroDivisionError branches in the loops).
 
-Numba is optional: ``pip install jaxchain[bench]``.
+Compiled kernels are cached on disk (see :func:`cache_dir`).  Building the
+first kernel raises LLVM's limit on run-time alias checks for the process (see
+:func:`_llvm_options`).  Numba is optional: ``pip install jaxchain[bench]``.
 """
 
 from __future__ import annotations
@@ -35,8 +43,18 @@ import threading
 
 import numpy as np
 
-from .numpy_stepper import (COMPRESSION_RAMP_M, COMPRESSION_TANGENT, FRICTION_REG_SPEED_M_S, GRAVITY_M_S2,
-                            SMALL_X, RefState, ReferenceModel, logger_sos, reference_model, reference_params)
+from .numpy_stepper import (
+    COMPRESSION_RAMP_M,
+    COMPRESSION_TANGENT,
+    FRICTION_REG_SPEED_M_S,
+    GRAVITY_M_S2,
+    SMALL_X,
+    ReferenceModel,
+    RefState,
+    logger_sos,
+    reference_model,
+    reference_params,
+)
 
 try:
     import numba
@@ -65,7 +83,7 @@ TANH_TINY = 0.0004
 """Below this |x|, tanh(x) = x (as XLA does)."""
 
 
-# --- two vectorisable bit tricks --------------------------------------------------------------
+# --- vectorisable building blocks ------------------------------------------------------------
 
 
 @intrinsic
@@ -134,7 +152,7 @@ _EXP = {
                     ln2_lo=1.90821492927058770002e-10, degree=12),
 }
 
-_SOURCE = string.Template('''
+_PRELUDE = '''
 import math
 import numpy as np
 from numba import njit, prange
@@ -183,6 +201,9 @@ def _sin_cos(a):
         co = co * z + F(c)
     return a * s, co
 
+'''
+
+_SOURCE = string.Template(_PRELUDE + '''
 
 @njit(fastmath=FM, error_model="numpy")
 def _drive_sum(u, v, prm, s0, t, acc):
@@ -576,21 +597,15 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     pass2_args = dict(
         inv_K=repr(1.0 / K), inv_w_c=repr(1.0 / w), w_c=repr(w), eps=repr(COMPRESSION_TANGENT),
         one_m_eps=repr(1.0 - COMPRESSION_TANGENT), small=repr(SMALL_X), inv_small=repr(1.0 / SMALL_X))
-    phi = lambda form: string.Template(form).substitute(small=repr(SMALL_X))  # noqa: E731
+    phi = lambda form: string.Template(form).substitute(small=repr(SMALL_X))
     pass2 = string.Template(_PASS2).substitute(behind="up[b]", phi=phi(_PHI_BRANCH), **pass2_args)
     links_pass2 = string.Template(_PASS2).substitute(behind="u[e, b]", phi=phi(_PHI_SELECT),
                                                      **pass2_args).replace(", b]", "]")
-    drive_props, drive_exprs = _layout_code(rm, only=(3,))
+    drive_props, _ = _layout_code(rm, only=(3,))
     drive_only = drive_props + "\nkdr = drive * prm[8, b]\ncdr = drive * prm[9, b]"
-    e = _EXP[dtype]
-    fact = [1.0 / math.factorial(k) for k in range(e["degree"] + 1)]
-    tanh_body = string.Template(_TANH[tanh]).substitute(
-        clamp=repr(TANH_CLAMP), tiny=repr(TANH_TINY),
-        p_poly=_horner("p", "x2", list(TANH_P)), q_poly=_horner("q", "x2", list(TANH_Q)))
     inlet = rm.drive_inlet_m - rm.blend_m - float(rm.position_m[0]) - 0.5 * P
     return _SOURCE.substitute(
-        dtype=dtype, tanh_body=tanh_body, exp_max=repr(e["max"]), exp_magic=repr(e["magic"]),
-        ln2_hi=repr(e["ln2_hi"]), ln2_lo=repr(e["ln2_lo"]), exp_poly=_horner("p", "r", fact),
+        **_prelude_args(dtype, tanh),
         inv_p=repr(1.0 / rm.link_pitch_m), p=repr(rm.link_pitch_m), inlet=repr(inlet), inv_P=repr(1.0 / P),
         pass1_16=_indent(pass1, 16), pass1_20=_indent(pass1, 20), pass2_16=_indent(pass2, 16),
         pass2_20=_indent(pass2, 20), links_pass1=_indent(links_pass1, 16),
@@ -606,8 +621,9 @@ _LLVM_OPTIONS_SET = False
 
 
 def _llvm_options() -> None:
-    """Let LLVM's loop vectoriser version the link loop: it touches some 25 arrays, beyond the
-    default limit of 8 runtime alias checks (it then gives up: "too many memory checks")."""
+    """Let LLVM's loop vectoriser version the link loops: they touch more arrays than its
+    default limit of 8 run-time alias checks allows (it then gives up: "too many memory
+    checks").  A process-wide LLVM setting; it only permits more checks."""
     global _LLVM_OPTIONS_SET
     if not _LLVM_OPTIONS_SET:
         import llvmlite.binding as llvm
@@ -782,7 +798,7 @@ class NumbaStepper:
                           np.zeros((self.blocks, self.C), self.dtype), minus, minus.copy(), 0)
 
     def from_ref_state(self, st: RefState) -> BlockState:
-        b = lambda a: self._to_blocks(np.asarray(a, self.dtype))  # noqa: E731
+        b = lambda a: self._to_blocks(np.asarray(a, self.dtype))
         minus = -np.ones((self.blocks, self.C), np.int64)
         return BlockState(b(st.u), b(st.v), b(st.force), b(st.strain), b(st.filt), b(st.accel), minus,
                           minus.copy(), int(st.step))
@@ -812,7 +828,7 @@ class NumbaStepper:
         if self._spare is None or self._spare.shape != st.force.shape:
             self._spare = np.empty_like(st.force)
         if self.layout == "links":   # one variant per block: the link arrays as (blocks, n)
-            flat = lambda a: a.reshape(a.shape[:2])  # noqa: E731
+            flat = lambda a: a.reshape(a.shape[:2])
             self._ns["advance_links"](flat(st.u), flat(st.v), flat(st.force), flat(self._spare), flat(st.strain),
                                       st.filt, st.accel, flat(self.prm), self.s0, self.sos, st.step // self.M,
                                       samples, self.M, self.h, self.rm.tracked, *rec, st.first_bad, st.bad_link)
@@ -843,39 +859,28 @@ def rational_tanh(x, dtype=np.float64) -> np.ndarray:
     return np.where(np.abs(x) < TANH_TINY, x, xc * p / q)
 
 
-def kernel_tanh(x, dtype=np.float64, tanh: str = "rational") -> np.ndarray:
-    """The kernel's own compiled tanh applied to an array (for tests)."""
+def _prelude_args(dtype, tanh: str) -> dict:
+    """Substitutions of the helper functions' source (dtype, tanh, exp)."""
     e = _EXP[np.dtype(dtype).name]
-    src = string.Template('''
-import math
-import numpy as np
-from numba import njit
-F = np.$dtype
+    return dict(
+        dtype=np.dtype(dtype).name, exp_max=repr(e["max"]), exp_magic=repr(e["magic"]), ln2_hi=repr(e["ln2_hi"]),
+        ln2_lo=repr(e["ln2_lo"]),
+        exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(e["degree"] + 1)]),
+        tanh_body=string.Template(_TANH[tanh]).substitute(
+            clamp=repr(TANH_CLAMP), tiny=repr(TANH_TINY),
+            p_poly=_horner("p", "x2", list(TANH_P)), q_poly=_horner("q", "x2", list(TANH_Q))))
 
-@njit(fastmath=FM, error_model="numpy", inline="always")
-def _exp_neg(x):
-    y = -_mn(x, F($exp_max))
-    kk = y * F(1.4426950408889634) + F($exp_magic)
-    k = kk - F($exp_magic)
-    r = (y - k * F($ln2_hi)) - k * F($ln2_lo)
-$exp_poly
-    return p * _pow2_from_magic(kk)
 
-@njit(fastmath=FM, error_model="numpy", inline="always")
-def _tanh(x):
-$tanh_body
+def kernel_tanh(x, dtype=np.float64, tanh: str = "rational") -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's own compiled tanh(x) and e^{−|x|} applied to an array (for tests)."""
+    src = string.Template(_PRELUDE + '''
 
 @njit(fastmath=FM, error_model="numpy")
 def apply(a, out, expo):
     for i in range(a.shape[0]):
         out[i] = _tanh(a[i])
         expo[i] = _exp_neg(abs(a[i]))
-''').substitute(dtype=np.dtype(dtype).name, exp_max=repr(e["max"]), exp_magic=repr(e["magic"]),
-                ln2_hi=repr(e["ln2_hi"]), ln2_lo=repr(e["ln2_lo"]),
-                exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(e["degree"] + 1)]),
-                tanh_body=string.Template(_TANH[tanh]).substitute(
-                    clamp=repr(TANH_CLAMP), tiny=repr(TANH_TINY),
-                    p_poly=_horner("p", "x2", list(TANH_P)), q_poly=_horner("q", "x2", list(TANH_Q))))
+''').substitute(**_prelude_args(dtype, tanh))
     ns = _kernel(src)
     a = np.ascontiguousarray(np.ravel(np.asarray(x, dtype)))
     out, expo = np.empty_like(a), np.empty_like(a)

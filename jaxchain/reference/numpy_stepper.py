@@ -210,7 +210,7 @@ class RefState:
     accel: np.ndarray
     step: int = 0
 
-    def copy(self) -> "RefState":
+    def copy(self) -> RefState:
         return RefState(self.u.copy(), self.v.copy(), self.force.copy(), self.strain.copy(),
                         self.filt.copy(), self.accel.copy(), self.step)
 
@@ -363,10 +363,10 @@ class NumpyStepper:
         mass = rm.mass_kg + goods * self.goods_mass
         force_prev = force[self.prev]
         normal = rail * mass * GRAVITY_M_S2
-        if not np.isscalar(curvature):
+        if not (np.isscalar(curvature) and curvature == 0.0):
             normal = normal + curvature * P * np.maximum(0.5 * (force_prev + force), 0.0)
         resist = (self.mu_load + q.G * np.abs(v)) * normal
-        if not np.isscalar(brake):
+        if not (np.isscalar(brake) and brake == 0.0):
             resist = resist + brake * P
         slip = np.tanh(v * (1.0 / FRICTION_REG_SPEED_M_S))
         friction = -resist * slip
