@@ -48,13 +48,8 @@ def to_chunks(p: ModelParams, chunk: int, chunks: int, dtype) -> ModelParams:
     total = chunk * chunks
 
     def f(x):
-        x = jnp.ravel(jnp.asarray(x, dtype))
-        x = jnp.broadcast_to(x, (max(x.size, 1),)) if x.size == 1 else x
-        if x.size == 1:
-            x = jnp.broadcast_to(x, (total,))
-        else:
-            x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (total - x.size,))])
-        return x.reshape(chunks, chunk)
+        x = jnp.ravel(jnp.asarray(x, dtype))  # a scalar leaf pads to all variants alike
+        return jnp.concatenate([x, jnp.broadcast_to(x[-1:], (total - x.size,))]).reshape(chunks, chunk)
 
     return jax.tree_util.tree_map(f, p)
 
