@@ -45,7 +45,8 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
         t = float(np.median(times))
         steps = args.duration / res.dt_s
-        print(f"{K:>3} {model.segments:>8} {res.dt_s:>10.3g} {first:>15.2f} {t:>8.2f} {steps * model.segments / t:>13.3g}")
+        print(f"{K:>3} {model.segments:>8} {res.dt_s:>10.3g} {first:>15.2f} {t:>8.2f} "
+              f"{steps * model.segments / t:>13.3g}")
 
 
 if __name__ == "__main__":

@@ -44,12 +44,15 @@ def use_cpu_devices(n: int = 2) -> None:
 
 def parser(name: str, doc: str) -> argparse.ArgumentParser:
     """The common arguments: --out, --quick, --full, --segment-links, --no-progress."""
-    ap = argparse.ArgumentParser(prog=f"{name}.py", description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog=f"{name}.py", description=doc,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("out") / name, help=f"output folder (default out/{name})")
     size = ap.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="tiny case for the tests (seconds; the checks are smoke only)")
+    size.add_argument("--quick", action="store_true",
+                      help="tiny case for the tests (seconds; the checks are smoke only)")
     size.add_argument("--full", action="store_true", help="the full 540-link model (K = 1), meant for a GPU")
-    ap.add_argument("--segment-links", type=int, default=None, help="links per segment K of the reduced model (overrides the default)")
+    ap.add_argument("--segment-links", type=int, default=None,
+                    help="links per segment K of the reduced model (overrides the default)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap
 
@@ -125,7 +128,7 @@ class Experiment:
         self.say(f"wrote {path}")
         return path
 
-    def finish(self, summary: dict | None = None) -> "Experiment":
+    def finish(self, summary: dict | None = None) -> Experiment:
         """Write checks.csv and summary.json, print the PASS/FAIL lines again."""
         rows = [dataclasses.asdict(c) | {"result": "PASS" if c.passed else "FAIL"} for c in self.checks]
         self.table(pd.DataFrame(rows, columns=["conclusion", "claim", "result", "detail", "passed"]), "checks")

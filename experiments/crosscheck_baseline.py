@@ -55,7 +55,8 @@ def main() -> None:
             row |= {f"band_{key}_measured_dB": a, f"band_{key}_simulated_dB": b,
                     f"peak_{key}_measured_Hz": fpm, f"peak_{key}_simulated_Hz": fps,
                     f"peak_{key}_measured_dB": lpm, f"peak_{key}_simulated_dB": lps}
-            print(f"  {key:>9}: band {a:6.1f} / {b:6.1f} dB; peak {fpm:6.2f} Hz {lpm:6.1f} dB / {fps:6.2f} Hz {lps:6.1f} dB")
+            print(f"  {key:>9}: band {a:6.1f} / {b:6.1f} dB; peak {fpm:6.2f} Hz {lpm:6.1f} dB / {fps:6.2f} Hz "
+                  f"{lps:6.1f} dB")
         rows.append(row)
         save_figure_atomic(plot_record(sim, measured=meas, sample_rate_hz=fs, title=run_id), args.out / f"{run_id}.png")
     write_csv_atomic(pd.DataFrame(rows), args.out / "crosscheck.csv")

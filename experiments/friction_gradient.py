@@ -53,7 +53,8 @@ def window_rms(rec: pd.DataFrame, window_s: float = 5.0) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def meshing_fraction(accel: np.ndarray, fs: float, f_z: float, harmonics: int = 10, half_width_hz: float = 0.3) -> float:
+def meshing_fraction(accel: np.ndarray, fs: float, f_z: float, harmonics: int = 10,
+                     half_width_hz: float = 0.3) -> float:
     """Share of the acceleration power (0.5–100 Hz) in lines at k·f_z, k = 1…harmonics (±half_width)."""
     f, psd = signal.welch(accel, fs=fs, nperseg=min(len(accel), 4096))
     band = (f >= 0.5) & (f <= 100)
@@ -100,7 +101,8 @@ def plot_fig5(curves: pd.DataFrame, rec: pd.DataFrame, rails, pset, load_kg: flo
         r = rec[rec.variant == j]
         G = float(pset.friction[rail].G_s_per_m)
         ax_acc[j].plot(r.time_s, r.accel_m_s2, lw=0.4, color=colours.get(rail))
-        ax_acc[j].set(ylabel="acceleration (m/s²)", title=f"rail {rail} (G = {G:+g} s/m)" + (f" — {title}" if j == 0 else ""))
+        ax_acc[j].set(ylabel="acceleration (m/s²)",
+                      title=f"rail {rail} (G = {G:+g} s/m)" + (f" — {title}" if j == 0 else ""))
         ax_acc[j].sharex(ax_v)
     for j, rail in reversed(list(enumerate(rails))):
         r = rec[rec.variant == j]
@@ -133,7 +135,8 @@ def main(argv: list[str] | None = None) -> Experiment:
 
     rows = pd.DataFrame({"rail": list(RAILS)})
     p = batched_params(pset, rows, speed_m_s=args.speed, load_kg=args.load, teeth=args.teeth)
-    ex.say(f"simulating rails {RAILS} at {args.speed} m/s, {args.load} kg, K = {K} ({model.segments} segments), {duration:g} s")
+    ex.say(f"simulating rails {RAILS} at {args.speed} m/s, {args.load} kg, K = {K} ({model.segments} segments), "
+           f"{duration:g} s")
     res = run_model(model, p, duration, progress=ex.progress_bars)
     rec = res.record
     ex.say(f"simulated (dt = {res.dt_s:.3g} s)")
@@ -148,7 +151,8 @@ def main(argv: list[str] | None = None) -> Experiment:
     metrics["linear_least_damped_Hz"] = freq
     ex.table(metrics, "metrics")
     ex.figure(plot_fig5(curves, rec, RAILS, pset, args.load, run_in,
-                        f"tracked link, {args.speed:g} m/s, {args.load:g} kg, {args.teeth} teeth, K = {K}"), "fig5_friction_gradient")
+                        f"tracked link, {args.speed:g} m/s, {args.load:g} kg, {args.teeth} teeth, K = {K}"),
+              "fig5_friction_gradient")
 
     A, B = (metrics.set_index("rail").loc[r] for r in RAILS)
     gA, gB = (float(pset.friction[r].G_s_per_m) for r in RAILS)
@@ -160,7 +164,8 @@ def main(argv: list[str] | None = None) -> Experiment:
     sratio = B.speed_std_m_s / A.speed_std_m_s
     ex.check("6", "with a rising μ(v) the speed stays nearly constant after running-in",
              A.speed_std_rel <= 0.02 and sratio >= 3.0,
-             f"speed std after {run_in:g} s: rail A {A.speed_std_m_s * 1e3:.3g} mm/s = {100 * A.speed_std_rel:.2f} % of "
+             f"speed std after {run_in:g} s: rail A {A.speed_std_m_s * 1e3:.3g} mm/s = {100 * A.speed_std_rel:.2f} % "
+             "of "
              f"{args.speed:g} m/s (≤ 2 %); rail B {B.speed_std_m_s * 1e3:.3g} mm/s ({sratio:.0f}×, ≥ 3×), "
              f"B's speed ranges {B.speed_min_m_s:.3f}…{B.speed_max_m_s:.3f} m/s")
     ex.check("4", "friction-induced vibration: a falling μ(v) destabilises steady sliding, a rising one damps it",

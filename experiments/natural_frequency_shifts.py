@@ -51,7 +51,8 @@ def longer_rig(rig, extra_links: int):
 def frequencies(model, p, modes: int) -> dict:
     nat = natural_frequencies(model, p, modes)
     mod, _ = modal_frequencies(model, p, modes)
-    return {**{f"natural_{i + 1}_Hz": f for i, f in enumerate(nat)}, **{f"modal_{i + 1}_Hz": f for i, f in enumerate(mod)}}
+    return {**{f"natural_{i + 1}_Hz": f for i, f in enumerate(nat)}, **{f"modal_{i + 1}_Hz": f for i,
+                                                                        f in enumerate(mod)}}
 
 
 def shift_table(rig, pset, K: int, *, links, loads, scales, modes: int, say=print) -> pd.DataFrame:
@@ -77,7 +78,8 @@ def shift_table(rig, pset, K: int, *, links, loads, scales, modes: int, say=prin
     return pd.DataFrame(rows)
 
 
-LABELS = {"chain_length": "chain length (m)", "goods_load": "goods load (kg)", "stiffness_scale": "stiffness scale (p1, p2, p4)"}
+LABELS = {"chain_length": "chain length (m)", "goods_load": "goods load (kg)",
+          "stiffness_scale": "stiffness scale (p1, p2, p4)"}
 
 
 def plot_shifts(table: pd.DataFrame, modes: int, title: str):
@@ -107,7 +109,8 @@ def monotone(t: pd.DataFrame, col: str, sign: int) -> bool:
 def main(argv: list[str] | None = None) -> Experiment:
     ap = parser(NAME, __doc__)
     ap.add_argument("--modes", type=int, default=5)
-    ap.add_argument("--links", type=int, nargs="*", default=None, help="chain lengths in links (default 540 600 660 720 900)")
+    ap.add_argument("--links", type=int, nargs="*", default=None,
+                    help="chain lengths in links (default 540 600 660 720 900)")
     ap.add_argument("--loads", type=float, nargs="*", default=None, help="kg (default 0 10 25 50 75 100)")
     ap.add_argument("--stiffness", type=float, nargs="*", default=None, help="scales (default 0.5 0.75 1 1.5 2)")
     args = ap.parse_args(argv)
@@ -139,7 +142,8 @@ def main(argv: list[str] | None = None) -> Experiment:
     ex.check("length", "a longer chain lowers the natural frequencies",
              all(monotone(t, c, -1) for c in nat) and all(monotone(t, c, -1) for c in mod),
              f"{t.value.iloc[0]:.2f} → {t.value.iloc[-1]:.2f} m: modes 1–{m} {change(t, nat)} Hz; f ∝ L^α, α = "
-             + ", ".join(f"{a:.2f}" for a in alpha) + f" (a uniform string: −1); modal (with capstan) {change(t, mod)} Hz")
+             + ", ".join(f"{a:.2f}" for a in alpha) + f" (a uniform string: −1); modal (with capstan) {change(t, mod)} "
+                                                      "Hz")
     t = table[table.variable == "goods_load"]
     rel = (t[nat].iloc[-1].to_numpy() / t[nat].iloc[0].to_numpy() - 1) * 100
     ex.check("load", "goods load lowers the natural frequencies",

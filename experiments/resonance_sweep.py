@@ -127,7 +127,8 @@ def plot_sweep(m: pd.DataFrame, lin: pd.DataFrame, order_peaks: pd.DataFrame, ma
             if fz.min() <= f / k <= fz.max():
                 ax.axvline(f / k, color=colours[k], lw=0.6, alpha=0.6)
                 ax.text(f / k, ymax * 1.02, f"{n + 1}/{k}", color=colours[k], fontsize=7, ha="center", va="bottom")
-    ax.set(ylabel="max acceleration amplitude (m/s²)", title=title + "\nlines: modal frequency n / order k (at the median speed)")
+    ax.set(ylabel="max acceleration amplitude (m/s²)",
+           title=title + "\nlines: modal frequency n / order k (at the median speed)")
     ax.legend(loc="upper left", fontsize=8)
     for k in ORDERS:
         ax2.semilogy(fz, m[f"meshing_amp_h{k}_m_s2"], color=colours[k], lw=0.9, label=f"line at {k}·f_z")
@@ -168,7 +169,8 @@ def main(argv: list[str] | None = None) -> Experiment:
     ap.add_argument("--teeth", type=int, default=12)
     ap.add_argument("--duration", type=float, default=None, help="simulated time, s (default 30; --quick 8)")
     ap.add_argument("--run-in", type=float, default=None, help="s (default 10; --quick 3)")
-    ap.add_argument("--linear-speeds", type=int, default=None, help="speeds of the linear analysis (default 14; --quick 3)")
+    ap.add_argument("--linear-speeds", type=int, default=None,
+                    help="speeds of the linear analysis (default 14; --quick 3)")
     args = ap.parse_args(argv)
     ex = Experiment(NAME, args)
     K = segment_links(args, 4)
@@ -212,8 +214,10 @@ def main(argv: list[str] | None = None) -> Experiment:
         ex.check("7", "the resonances lie where a meshing order k·f_z meets a linearised natural frequency",
                  bool(np.all(err_mod <= MATCH_TOLERANCE)),
                  f"{len(order_peaks)} line-amplitude peaks (orders {ORDERS}): modal frequencies (with capstan) within "
-                 f"median {100 * np.median(err_mod):.1f} %, max {100 * err_mod.max():.1f} % (≤ {100 * MATCH_TOLERANCE:g} %); "
-                 f"undamped natural frequencies median {100 * np.median(err_nat):.1f} %, max {100 * err_nat.max():.1f} %. "
+                 f"median {100 * np.median(err_mod):.1f} %, max {100 * err_mod.max():.1f} % (≤ "
+                 f"{100 * MATCH_TOLERANCE:g} %); "
+                 f"undamped natural frequencies median {100 * np.median(err_nat):.1f} %, max {100 * err_nat.max():.1f} "
+                 "%. "
                  + listing)
     else:
         ex.check("7", "the resonances lie where a meshing order k·f_z meets a linearised natural frequency", False,
@@ -222,9 +226,11 @@ def main(argv: list[str] | None = None) -> Experiment:
         e = np.abs(max_peaks.modal_error.to_numpy())
         inside = max_peaks.dominant_is_harmonic.to_numpy() & (e <= max_peaks.half_power_halfwidth.to_numpy())
         ex.check("7", "every peak of the maximum amplitude is a meshing resonance", bool(np.all(inside)),
-                 f"{int(inside.sum())}/{len(max_peaks)} peaks whose dominant line is a meshing harmonic k·f_z inside the "
+                 f"{int(inside.sum())}/{len(max_peaks)} peaks whose dominant line is a meshing harmonic k·f_z inside "
+                 "the "
                  f"half-power band of a linearised mode: "
-                 + "; ".join(f"f_z {r.meshing_frequency_Hz:.2f} Hz: line {r.dominant_frequency_Hz:.2f} Hz = {r.order}·f_z "
+                 + "; ".join(f"f_z {r.meshing_frequency_Hz:.2f} Hz: line {r.dominant_frequency_Hz:.2f} Hz = "
+                             f"{r.order}·f_z "
                              f"{'' if r.dominant_is_harmonic else '(NOT) '}↔ mode {r.modal_mode} {r.modal_Hz:.2f} Hz "
                              f"({100 * r.modal_error:+.1f} %, band ±{100 * r.half_power_halfwidth:.0f} %)"
                              for r in max_peaks.itertuples()))

@@ -37,7 +37,8 @@ def cell_params(base, speeds, loads, *, mu0: float, H: float, G, teeth: float):
     """Parameters with leaves (B,) for cells (speed, load) and gradient(s) G."""
     speeds, loads = np.asarray(speeds, float), np.asarray(loads, float)
     B = speeds.size
-    return dataclasses.replace(base, friction=FrictionParams(np.full(B, mu0), np.broadcast_to(np.asarray(G, float), (B,)).copy(),
+    return dataclasses.replace(base, friction=FrictionParams(np.full(B, mu0),
+                                                             np.broadcast_to(np.asarray(G, float), (B,)).copy(),
                                                              np.full(B, H)),
                                run=RunConditions(speeds, loads, np.full(B, float(teeth))))
 
@@ -66,7 +67,8 @@ def simulate_checks(model, base, cells, gcrit, *, mu0, H, delta, duration, early
     res = run_model(model, p, duration, field_every=5, progress=progress)
     measured, rms = vibration_growth_rates(res.fields["time_s"], res.fields["speed_m_s"], early, late)
     predicted = growth_rates(model, p, max_hz)[0]
-    table = pd.DataFrame({"speed_m_s": V, "load_kg": M, "G_s_per_m": G, "critical_gradient_s_per_m": np.repeat(gcrit, 2),
+    table = pd.DataFrame({"speed_m_s": V, "load_kg": M, "G_s_per_m": G,
+                          "critical_gradient_s_per_m": np.repeat(gcrit, 2),
                           "predicted_growth_per_s": predicted, "measured_growth_per_s": measured})
     table["predicted"] = np.where(predicted > 0, "grows", "decays")
     table["measured"] = np.where(measured > 0, "grows", "decays")
@@ -107,7 +109,8 @@ def plot_checks(table: pd.DataFrame, history: pd.DataFrame, early, late, title: 
                           f"(meas. {row.measured_growth_per_s:+.2f}, pred. {row.predicted_growth_per_s:+.2f} 1/s)")
     for lo, hi in (early, late):
         ax.axvspan(lo, hi, color="0.9", zorder=-1)
-    ax.set(xlabel="time (s)  (grey: windows of the measured growth)", ylabel="RMS speed vibration over all segments (m/s)",
+    ax.set(xlabel="time (s)  (grey: windows of the measured growth)",
+           ylabel="RMS speed vibration over all segments (m/s)",
            title=title)
     ax.legend(fontsize=7)
     return fig
@@ -120,7 +123,8 @@ def main(argv: list[str] | None = None) -> Experiment:
     ap.add_argument("--mu0", type=float, default=0.2)
     ap.add_argument("--H", type=float, default=1e-4, help="friction load coefficient, m/N")
     ap.add_argument("--teeth", type=int, default=12, help="teeth for the map (the simulated checks use 60)")
-    ap.add_argument("--tol", type=float, default=None, help="bisection tolerance on G, s/m (default 1e-3; --quick 4e-3)")
+    ap.add_argument("--tol", type=float, default=None,
+                    help="bisection tolerance on G, s/m (default 1e-3; --quick 4e-3)")
     ap.add_argument("--max-frequency", type=float, default=50.0, help="modes considered, Hz")
     ap.add_argument("--delta", type=float, default=0.03, help="simulated checks at G_crit ∓ delta, s/m")
     ap.add_argument("--duration", type=float, default=None, help="simulated checks, s (default 16; --quick 8)")
@@ -154,18 +158,22 @@ def main(argv: list[str] | None = None) -> Experiment:
                                       late=late, max_hz=args.max_frequency, progress=ex.progress_bars, **kw)
     ex.table(checks, "simulated_checks")
     ex.table(history, "simulated_rms_history")
-    ex.figure(plot_checks(checks, history, early, late, f"simulated vibration at G_crit ∓ {args.delta:g} s/m, 60 teeth, K = {K}"),
+    ex.figure(plot_checks(checks, history, early, late,
+                          f"simulated vibration at G_crit ∓ {args.delta:g} s/m, 60 teeth, K = {K}"),
               "simulated_checks")
 
     agree = checks.predicted == checks.measured
-    ex.check("6", "the linear critical gradient separates growing from decaying vibration in simulation", bool(agree.all()),
+    ex.check("6", "the linear critical gradient separates growing from decaying vibration in simulation",
+             bool(agree.all()),
              f"{int(agree.sum())}/{len(checks)} runs as predicted: "
-             + "; ".join(f"{r.speed_m_s:g} m/s {r.load_kg:g} kg G = {r.G_s_per_m:+.3f} (G_crit {r.critical_gradient_s_per_m:+.3f}): "
+             + "; ".join(f"{r.speed_m_s:g} m/s {r.load_kg:g} kg G = {r.G_s_per_m:+.3f} (G_crit "
+                         f"{r.critical_gradient_s_per_m:+.3f}): "
                          f"measured {r.measured_growth_per_s:+.3f} 1/s, predicted {r.predicted_growth_per_s:+.3f} 1/s"
                          for r in checks.itertuples()))
     g_test = float(g_cells[cells.index(TEST_CELL)])
     ex.check("6", "agrees with tests/test_simulate.py (0.15 m/s, 50 kg: G = −0.1 grows, −0.05 decays)",
-             -0.1 < g_test < -0.05, f"G_crit = {g_test:+.4f} s/m at {TEST_CELL[0]} m/s, {TEST_CELL[1]:g} kg (−0.1 < G_crit < −0.05)")
+             -0.1 < g_test < -0.05, f"G_crit = {g_test:+.4f} s/m at {TEST_CELL[0]} m/s, {TEST_CELL[1]:g} kg (−0.1 < "
+                                    "G_crit < −0.05)")
     g = table.critical_gradient_s_per_m.to_numpy()
     rail_b = float(pset.friction["B"].G_s_per_m)
     ex.check("rec. 3", "a μ rising with speed (G ≥ 0, rail A) keeps steady sliding stable; rail B's falling μ does not",

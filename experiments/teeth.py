@@ -62,7 +62,7 @@ def amplitude_per_teeth(scan: pd.DataFrame, order: int = 1) -> pd.DataFrame:
 
 
 def plot_fig7(best: pd.DataFrame, title: str, order: int = 1):
-    """Maximum amplitude and resonant line amplitude over z, the polygon fluctuation (scaled to z_min) and power-law fits."""
+    """Maximum and resonant line amplitude over z, the polygon fluctuation (scaled to z_min) and power-law fits."""
     plt = mpl()
     fig, ax = plt.subplots(figsize=(8.5, 5), constrained_layout=True)
     z = best.teeth.to_numpy()
@@ -136,7 +136,8 @@ def main(argv: list[str] | None = None) -> Experiment:
     al = best.line_amplitude_m_s2.to_numpy()
     ex.check("7", "the resonant line follows the polygon fluctuation 1 − cos(π/z)", 0.7 <= beta_line <= 1.3,
              f"RMS line at {args.order}·f_z ∝ (1 − cos(π/z))^β with β = {beta_line:.2f} (0.7…1.3), {al[0]:.3g} → "
-             f"{al[-1]:.3g} m/s² (ratio {al[0] / al[-1]:.1f}; fluctuation ratio z = {z[0]}/{z[-1]}: {fl[0] / fl[-1]:.1f}); "
+             f"{al[-1]:.3g} m/s² (ratio {al[0] / al[-1]:.1f}; fluctuation ratio z = {z[0]}/{z[-1]}: "
+             f"{fl[0] / fl[-1]:.1f}); "
              f"maximum amplitude β = {beta:.2f}; the maximum lies at the scan edge for "
              f"{int(best.amplitude_at_scan_edge.sum())} of {len(best)} z (line: {int(best.line_at_scan_edge.sum())})")
     return ex.finish({"segment_links": K, "resonance_speed_m_s": v_res, "resonance_frequency_Hz": f_res,

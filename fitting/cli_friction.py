@@ -32,19 +32,26 @@ def register(sub) -> None:
     p.add_argument("--segment-links", type=int, default=4, help="links per segment of the model (default 4)")
     p.add_argument("--rails", nargs="*", default=None, help="rails to fit (default: all)")
     p.add_argument("--run-in", type=float, default=20.0, help="run-in left out of the spectra, s")
-    p.add_argument("--starts", type=int, default=4, help="starts of the gradient fit, run at once")
-    p.add_argument("--iterations", type=int, default=8, help="Levenberg–Marquardt iterations")
+    p.add_argument("--starts", type=int, default=5,
+                   help="start grid of N×N (μ0, G) points around friction.csv, simulated at once")
+    p.add_argument("--descents", type=int, default=1, help="Levenberg–Marquardt descents from the best starts")
+    p.add_argument("--fit-speed-from", type=float, default=0.15,
+                   help="gradient fit on the runs at this speed and above, m/s (errors reported for all)")
+    p.add_argument("--iterations", type=int, default=5, help="Levenberg–Marquardt iterations")
     p.add_argument("--prior-weight", type=float, default=0.0, help="weight of friction.csv as a prior")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from jaxchain.bench import ensure_host_devices
+
+    ensure_host_devices()  # one JAX CPU device per core, before JAX starts its backend
     from jaxchain.io import save_figure_atomic, write_json_atomic
     from jaxchain.params import load_params
     from jaxchain.rig import load_dataset
     from jaxchain.simulate import cached_model
 
-    from .friction import fit_friction, friction_figures
+    from .friction import fit_friction, friction_figures, loss_landscape_figure
 
     ds = load_dataset(args.dataset)  # validate everything before anything is written
     pset = load_params(args.params)
@@ -52,11 +59,14 @@ def _run(args: argparse.Namespace) -> int:
     model = cached_model(ds.rig, args.segment_links)
     args.out.mkdir(parents=True, exist_ok=True)
     fit = fit_friction(ds, material, pset.drive, model, rails=args.rails, run_in_s=args.run_in, starts=args.starts,
-                       iterations=args.iterations, prior_weight=args.prior_weight, state_dir=args.out)
+                       descents=args.descents, iterations=args.iterations, fit_speed_from_m_s=args.fit_speed_from,
+                       prior_weight=args.prior_weight, state_dir=args.out)
     write_json_atomic(fit.to_json(), args.out / "friction_fit.json")
     fig_s, fig_m = friction_figures(fit, ds)
     save_figure_atomic(fig_s, args.out / "friction_spectra.png")
     save_figure_atomic(fig_m, args.out / "friction_mu.png")
+    if fit.landscape:
+        save_figure_atomic(loss_landscape_figure(fit), args.out / "friction_loss.png")
     for rail, r in fit.rails.items():
         print(f"rail {rail}: μ0 = {r['mu0']:.4f} ± {r['std']['mu0']:.4f}, G = {r['G_s_per_m']:.4f} ± "
               f"{r['std']['G_s_per_m']:.4f} s/m, H = {r['H_m_per_N']:.3g} m/N  ({r['method']}, {fit.seconds[rail]:.0f} s)")

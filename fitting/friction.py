@@ -36,15 +36,18 @@ from tqdm.auto import tqdm
 from jaxchain.errors import DatasetError
 from jaxchain.io import write_json_atomic
 from jaxchain.model import ChainModel, GRAVITY_M_S2
-from jaxchain.params import DriveParams, FrictionParams, ModelParams, RunConditions, ZenerParams
+from jaxchain.effects import EFFECT_SCALE
+from jaxchain.params import DriveParams, EffectParams, FrictionParams, ModelParams, RunConditions, ZenerParams
 from jaxchain.rig import Dataset, Run
+from jaxchain.engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
+from jaxchain.sensor import logger_filter
 from jaxchain.simulate import choose_time_step
 from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records
 
 from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
 
-SCALE = np.array([0.02, 0.1, 1e-4])
-"""Natural scale of (μ0, G in s/m, H in m/N) for the fit's unknowns."""
+PARAMETER_SCALE = {"mu0": 0.02, "G_s_per_m": 0.1, "H_m_per_N": 1e-4} | EFFECT_SCALE
+"""Natural scale of every parameter a spectral fit may move (SI)."""
 
 STAT_BANDS = [(0.5, 5.0), (5.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, 100.0)]
 
@@ -71,6 +74,12 @@ class RailRuns:
     @property
     def db(self) -> np.ndarray:
         return 10 * np.log10(self.psd + self.noise[:, None])
+
+    def subset(self, keep: np.ndarray) -> RailRuns:
+        """The runs where ``keep`` (B,) is true."""
+        keep = np.asarray(keep, bool)
+        return dataclasses.replace(self, runs=tuple(r for r, k in zip(self.runs, keep) if k), psd=self.psd[keep],
+                                   noise=self.noise[keep], weights=self.weights[keep])
 
 
 def friction_csv_start(ds: Dataset, rail: str) -> np.ndarray:
@@ -111,47 +120,100 @@ def prepare_rail(ds: Dataset, rail: str, run_in_s: float, band: tuple[float, flo
     return RailRuns(rail, runs, freq, psd, noise, bin_weights(psd, noise, mask), n / fs, run_in_s)
 
 
-def _params(material: ZenerParams, drive: DriveParams, runs: tuple[Run, ...], theta) -> ModelParams:
-    """Leaves (C·B,) for C friction candidates theta (C, 3) over the B runs."""
-    theta = jnp.atleast_2d(theta)
-    C, B = theta.shape[0], len(runs)
-    rep = lambda a: jnp.tile(jnp.asarray(a, theta.dtype), C)  # noqa: E731
-    per = lambda k: jnp.repeat(theta[:, k], B)  # noqa: E731
-    full = lambda x: jnp.full((C * B,), x, theta.dtype)  # noqa: E731
-    return ModelParams(
-        material=jax.tree_util.tree_map(full, material),
-        friction=FrictionParams(per(0), per(1), per(2)),
-        drive=jax.tree_util.tree_map(full, drive),
-        run=RunConditions(rep([r.speed_m_s for r in runs]), rep([r.load_kg for r in runs]),
-                          rep([float(r.teeth) for r in runs])),
-        stiffness_scale=full(1.0),
-    )
+FRICTION_NAMES = ("mu0", "G_s_per_m", "H_m_per_N")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """The parameters of a rail's simulations: what is fixed, and which ones θ holds.
+
+    Attributes:
+        material, drive: fixed (SI).
+        friction: fixed (μ0, G, H), (3,); those named in ``names`` come from θ instead.
+        effects: switched-on model extensions; effect_params: their fixed parameters.
+        names: the unknowns θ, in order: friction names and fields of EffectParams.
+    """
+
+    material: ZenerParams
+    drive: DriveParams
+    friction: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    effects: frozenset[str] = frozenset()
+    effect_params: EffectParams = EffectParams()
+    names: tuple[str, ...] = FRICTION_NAMES
+
+    @property
+    def scale(self) -> np.ndarray:
+        """Natural scale of each unknown (the fit steps in θ/scale)."""
+        return np.array([PARAMETER_SCALE[n] for n in self.names])
+
+    def params(self, runs: tuple[Run, ...], theta) -> ModelParams:
+        """Leaves (C·B,) for C candidates theta (C, len(names)) over the B runs (candidate-major)."""
+        theta = jnp.atleast_2d(theta)
+        C, B = theta.shape[0], len(runs)
+        rep = lambda a: jnp.tile(jnp.asarray(a, theta.dtype), C)  # noqa: E731
+        full = lambda x: jnp.full((C * B,), x, theta.dtype)  # noqa: E731
+        value = {n: jnp.repeat(theta[:, k], B) for k, n in enumerate(self.names)}
+        fr = [value.get(n, full(v)) for n, v in zip(FRICTION_NAMES, self.friction)]
+        fx = {f.name: value.get(f.name, full(getattr(self.effect_params, f.name)))
+              for f in dataclasses.fields(EffectParams)}
+        return ModelParams(
+            material=jax.tree_util.tree_map(full, self.material),
+            friction=FrictionParams(*fr),
+            drive=jax.tree_util.tree_map(full, self.drive),
+            run=RunConditions(rep([r.speed_m_s for r in runs]), rep([r.load_kg for r in runs]),
+                              rep([float(r.teeth) for r in runs])),
+            stiffness_scale=full(1.0),
+            effects=EffectParams(**fx),
+        )
 
 
 class RailSimulator:
-    """Simulated spectra of a rail's runs as a function of (μ0, G, H); jit-compiled, differentiable."""
+    """Simulated spectra of a rail's runs as a function of the unknowns θ of a :class:`ModelSpec`.
 
-    def __init__(self, model: ChainModel, data: RailRuns, material: ZenerParams, drive: DriveParams,
-                 theta_range: np.ndarray):
-        self.model, self.data, self.material, self.drive = model, data, material, drive
-        probe = _params(material, drive, data.runs, jnp.asarray(theta_range, jnp.float32))
+    jit-compiled and differentiable in θ.
+
+    Every evaluation simulates the whole record from rest, as measured: the
+    records are not stationary after the run-in (at 0.30 m/s the acceleration
+    envelope of rig-baseline still grows fourfold between 5 and 40 s), so a
+    short record from a warmed-up state would not match them. A few variants
+    (candidates × runs) run laid out (variants, segments), which vectorises
+    along the chain; many run as chunked ensembles over all devices
+    (:mod:`jaxchain.engine`).
+    """
+
+    def __init__(self, model: ChainModel, data: RailRuns, spec: ModelSpec, theta_range: np.ndarray):
+        self.model, self.data, self.spec = model, data, spec
+        probe = spec.params(data.runs, jnp.asarray(theta_range, jnp.float32))
         probe = jax.tree_util.tree_map(np.asarray, probe)
         self.dt_s, steps, _ = choose_time_step(model, probe)
-        # few variants: (variants, segments) layout vectorises along the chain
-        self.cfg = StepperConfig(self.dt_s, steps, link_axis=1, small_relaxation=relaxation_is_small(probe, self.dt_s))
+        small = relaxation_is_small(probe, self.dt_s)
+        self.cfg = {ax: StepperConfig(self.dt_s, steps, link_axis=ax, small_relaxation=small, effects=spec.effects)
+                    for ax in (0, 1)}
+        self.mesh = variant_mesh()
         fs = model.rig.sample_rate_hz
         self.samples = int(round(data.duration_s * fs))
         self.start = int(round(data.run_in_s * fs))
         self.segment = int(round(SEGMENT_S * fs))
         self.psd = jax.jit(self._psd)
 
+    def _accel(self, p: ModelParams, n: int, dtype):
+        """Tracked-link acceleration (samples, n) of n variants from rest."""
+        if n < DEFAULT_CHUNK:
+            p = jax.tree_util.tree_map(lambda x: x[:, None], p)  # broadcast against (variants, segments)
+            return simulate_records(self.model, self.cfg[1], p, n, self.samples, dtype)["accel_m_s2"]
+        chunk, chunks = chunk_layout(n, DEFAULT_CHUNK, self.mesh.size)
+        sections = logger_filter(self.model.rig.sample_rate_hz, self.dt_s).shape[0]
+        state = initial_chunks(self.model, chunk, chunks, sections, dtype)
+        _, rec = chunked_advance(self.model, self.cfg[0], self.samples - 1, self.mesh)(
+            to_chunks(p, chunk, chunks, dtype), state, 0)
+        accel = jnp.moveaxis(rec["accel_m_s2"], 1, 0).reshape(self.samples - 1, -1)[:, :n]
+        return jnp.concatenate([jnp.zeros((1, n), dtype), accel])  # sample 0: at rest
+
     def _psd(self, theta):
-        """PSD after run-in, shape (C, B, F), for candidates theta (C, 3)."""
+        """PSD after run-in, shape (C, B, F), for candidates theta (C, len(spec.names))."""
         theta = jnp.atleast_2d(theta)
-        p = _params(self.material, self.drive, self.data.runs, theta)
-        p = jax.tree_util.tree_map(lambda x: x[:, None], p)  # broadcast against (variants, segments)
         n = theta.shape[0] * len(self.data.runs)
-        accel = simulate_records(self.model, self.cfg, p, n, self.samples, theta.dtype)["accel_m_s2"]
+        accel = self._accel(self.spec.params(self.data.runs, theta), n, theta.dtype)
         _, psd = welch_psd(accel[self.start:], self.model.rig.sample_rate_hz, self.segment)
         return psd.reshape(theta.shape[0], len(self.data.runs), -1)
 
@@ -170,51 +232,77 @@ class RailSimulator:
 
 @dataclasses.dataclass
 class _LMState:
-    theta: list      # (C, 3) scaled unknowns of every start
+    theta: list      # (C, k) scaled unknowns of every descent
     lam: list        # (C,)
     cost: list       # (C,)
     iteration: int
+    start_costs: list = dataclasses.field(default_factory=list)  # (S,) cost of every start
 
     def save(self, path: Path | None) -> None:
         if path is not None:
             write_json_atomic(dataclasses.asdict(self), path)
 
 
-def levenberg_marquardt(sim: RailSimulator, starts: np.ndarray, *, prior: np.ndarray | None, prior_weight: float,
-                        iterations: int, state_file: Path | None, progress: bool):
-    """Levenberg–Marquardt from C starts at once, in the scaled unknowns z = θ/SCALE.
+@dataclasses.dataclass(frozen=True)
+class Descent:
+    """Result of :func:`levenberg_marquardt`.
 
-    All starts ride in one simulation (C·B variants). The residuals of start c
-    depend on θ_c alone, so three forward-mode tangents — each moving one
-    unknown of every start — give all C Jacobians in one ``jax.jacfwd``.
+    Attributes:
+        theta: the best descent's end point (k,); cov: its Gauss–Newton covariance (k, k), from
+            the Jacobian of the last iteration; cost: its cost; start_costs: the cost of every start (S,).
+    """
+
+    theta: np.ndarray
+    cov: np.ndarray
+    cost: float
+    start_costs: np.ndarray
+
+
+def levenberg_marquardt(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior: np.ndarray | None = None,
+                        prior_weight: float = 0.0, iterations: int, state_file: Path | None, progress: bool,
+                        label: str | None = None):
+    """Levenberg–Marquardt from the ``descents`` best of the starts, in the scaled unknowns z = θ/scale.
+
+    All starts are first simulated at once (one vmapped run); the descents ride
+    in one simulation (C·B variants) too. The residuals of descent c
+    depend on θ_c alone, so k forward-mode tangents — each moving one
+    unknown of every descent — give all C Jacobians in one ``jax.jacfwd``.
     The state is saved after every iteration to ``state_file`` and resumed from it.
 
-    Returns:
-        (θ of the best start (3,), its Gauss–Newton covariance (3, 3), its cost, costs of all starts (C,)).
-    """
-    d = sim.data
-    prior_z = None if prior is None or prior_weight <= 0 else jnp.asarray(prior / SCALE)
+    Args:
+        starts: (S, k) starting values of ``sim.spec.names``.
 
-    def resid(z):  # (C, 3) → (C, R)
-        psd = sim.psd(z * SCALE)
+    Returns:
+        a :class:`Descent`.
+    """
+    d, scale = sim.data, sim.spec.scale
+    k = len(scale)
+    prior_z = None if prior is None or prior_weight <= 0 else jnp.asarray(prior / scale)
+
+    def resid(z):  # (C, k) → (C, R)
+        psd = sim.psd(z * scale)
         r = spectral_residuals(psd, d.db[None], d.noise[None, :, None], d.weights[None]).reshape(z.shape[0], -1)
         if prior_z is not None:
             r = jnp.concatenate([r, math.sqrt(prior_weight) * (z - prior_z[None])], axis=1)
         return r
 
     resid_j = jax.jit(resid)
-    jac_j = jax.jit(lambda z: jax.jacfwd(lambda dz: resid(z + dz[None, :]))(jnp.zeros(3, z.dtype)))  # (C, R, 3)
+    jac_j = jax.jit(lambda z: jax.jacfwd(lambda dz: resid(z + dz[None, :]))(jnp.zeros(k, z.dtype)))  # (C, R, k)
     cost_of = lambda z: np.sum(np.asarray(resid_j(jnp.asarray(z, jnp.float32))) ** 2, axis=1)  # noqa: E731
     st = _LMState(**json.loads(state_file.read_text())) if state_file is not None and state_file.exists() else None
     if st is None:
-        z0 = np.asarray(starts, float) / SCALE
-        st = _LMState(z0.tolist(), [1e-2] * len(z0), cost_of(z0).tolist(), 0)
+        z0 = np.asarray(starts, float) / scale
+        cost0 = cost_of(z0)
+        best = np.argsort(cost0)[:max(1, descents)]
+        st = _LMState(z0[best].tolist(), [1e-2] * len(best), cost0[best].tolist(), 0, cost0.tolist())
         st.save(state_file)
-    bar = tqdm(total=iterations, initial=st.iteration, desc=f"fit rail {d.rail}", disable=not progress, leave=False)
+    bar = tqdm(total=iterations, initial=st.iteration, desc=label or f"fit rail {d.rail}", disable=not progress,
+               leave=False)
+    J = None
     while st.iteration < iterations:
         z, lam = np.asarray(st.theta), np.asarray(st.lam)
         zj = jnp.asarray(z, jnp.float32)
-        r, J = np.asarray(resid_j(zj), float), np.asarray(jac_j(zj), float)
+        r, J = np.asarray(resid_j(zj), float), np.nan_to_num(np.asarray(jac_j(zj), float))
         steps = np.stack([np.linalg.solve(Jc.T @ Jc + lc * np.diag(np.diag(Jc.T @ Jc) + 1e-9), -Jc.T @ rc)
                           for Jc, rc, lc in zip(J, r, lam)])
         trial = cost_of(z + steps)
@@ -230,34 +318,36 @@ def levenberg_marquardt(sim: RailSimulator, starts: np.ndarray, *, prior: np.nda
     bar.close()
     z = np.asarray(st.theta)
     best = int(np.argmin(st.cost))
-    J = np.asarray(jac_j(jnp.asarray(z, jnp.float32)), float)[best]
-    r = np.asarray(resid_j(jnp.asarray(z, jnp.float32)), float)[best]
-    cov = np.linalg.pinv(J.T @ J) * float(np.sum(r**2)) / max(len(r) - 3, 1)
-    return z[best] * SCALE, cov * np.outer(SCALE, SCALE), float(st.cost[best]), np.asarray(st.cost)
+    if J is None:  # resumed after the last iteration
+        J = np.nan_to_num(np.asarray(jac_j(jnp.asarray(z, jnp.float32)), float))
+    J = J[best]
+    cov = np.linalg.pinv(J.T @ J) * float(st.cost[best]) / max(J.shape[0] - k, 1)
+    return Descent(z[best] * scale, cov * np.outer(scale, scale), float(st.cost[best]), np.asarray(st.start_costs))
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
-                progress: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """Derivative-free fit of (μ0, G) on statistics (band levels in dB), H held at theta0's.
+                progress: bool, label: str | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Derivative-free fit on statistics (band levels in dB) for chaotic (stick–slip) records.
 
-    Each round evaluates a points×points grid as one vmapped simulation and
-    re-centres a grid of a third the span on the best cell. Returns (θ, std of
-    θ from the spread of the best 10 % of the last grid, cost).
+    The unknowns with a positive ``span`` (in the friction fit μ0 and G; H is
+    held) are searched: each round evaluates a grid of ``points`` per unknown
+    as one vmapped simulation and re-centres a grid of a third the span on the
+    best point. Returns (θ, std of θ from the spread of the best 10 % of the
+    last grid, cost).
     """
     target = sim.statistics_db(sim.data.psd)
     centre, half = np.asarray(theta0, float), np.asarray(span, float) / 2
     best, cost = centre, np.inf
-    for _ in tqdm(range(rounds), desc=f"grid fit rail {sim.data.rail}", disable=not progress, leave=False):
-        mu = np.linspace(centre[0] - half[0], centre[0] + half[0], points)
-        G = np.linspace(centre[1] - half[1], centre[1] + half[1], points)
-        cand = np.array([[m, g, centre[2]] for m in mu for g in G])
+    for _ in tqdm(range(rounds), desc=label or f"grid fit rail {sim.data.rail}", disable=not progress, leave=False):
+        axes = [np.linspace(c - h, c + h, points) if h > 0 else np.array([c]) for c, h in zip(centre, half)]
+        cand = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(centre))
         stats = sim.statistics_db(sim.psd(jnp.asarray(cand, jnp.float32)))
         costs = np.mean((stats - target[None]) ** 2, axis=(1, 2))
-        i = int(np.argmin(costs))
+        i = int(np.nanargmin(costs))
         if costs[i] < cost:
             best, cost = cand[i], float(costs[i])
         order = np.argsort(costs)[: max(2, len(costs) // 10)]
-        std = np.array([cand[order, 0].std(), cand[order, 1].std(), 0.0])
+        std = cand[order].std(axis=0)
         centre, half = best, half / 3
     return best, std, cost
 
@@ -272,6 +362,7 @@ class FrictionFit:
         per_run: {run_id: {"before_db", "after_db"}}.
         spectra: {run_id: (frequency_Hz, measured, before, after PSD)} for the figures.
         seconds: wall time per rail.
+        landscape: {rail: (starts (S, 3), loss (S,))} of the gradient-fitted rails (the start grid).
     """
 
     rails: dict
@@ -279,46 +370,73 @@ class FrictionFit:
     per_run: dict
     spectra: dict
     seconds: dict
+    landscape: dict = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"rails": self.rails, "spectral_error_db": self.spectral_error_db, "per_run": self.per_run,
                 "seconds": self.seconds}
 
 
+def start_grid(start: np.ndarray, points: int) -> np.ndarray:
+    """points² starts (points², 3) on a grid around the friction.csv plane: μ0 ±25 %, G ×0.4…1.6, H as is.
+
+    The spectral loss has local minima (resonances move with the tension), so
+    the descent starts from the best point of this grid, all evaluated in one
+    vmapped simulation.
+    """
+    g0 = start[1] if abs(start[1]) >= 0.02 else 0.02
+    mu = start[0] * np.linspace(0.75, 1.25, points) if points > 1 else np.array([start[0]])
+    G = g0 * np.linspace(0.4, 1.6, points) if points > 1 else np.array([g0])
+    return np.array([[m, g, start[2]] for m in mu for g in G])
+
+
 def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, model: ChainModel, *,
                  rails: list[str] | None = None, run_in_s: float = 20.0, band: tuple[float, float] = (0.5, 100.0),
-                 starts: int = 4, iterations: int = 8, prior_weight: float = 0.0, grid_points: int = 7,
-                 grid_rounds: int = 3, state_dir: Path | None = None, progress: bool = True) -> FrictionFit:
+                 starts: int = 5, descents: int = 1, iterations: int = 5, fit_speed_from_m_s: float = 0.15,
+                 prior_weight: float = 0.0, grid_points: int = 5, grid_rounds: int = 3,
+                 effects: frozenset[str] = frozenset(), effect_params: EffectParams = EffectParams(),
+                 state_dir: Path | None = None, progress: bool = True) -> FrictionFit:
     """Fit μ0, G, H of every rail (or ``rails``) to the rail's runs.
 
     A rail whose friction.csv gradient is negative is fitted on statistics by
-    :func:`grid_search` (stick–slip is chaotic), the others by
-    :func:`levenberg_marquardt` from ``starts`` starts spread around the
-    friction.csv plane.
+    :func:`grid_search` (stick–slip is chaotic). On the others, a grid of
+    ``starts``² points around the friction.csv plane (:func:`start_grid`) is
+    simulated at once and :func:`levenberg_marquardt` descends from the
+    ``descents`` best. The
+    gradient fit uses the runs at ``fit_speed_from_m_s`` and above (there the
+    friction shows in the meshing harmonics; the slow runs' spectra lie mostly
+    at the noise floor and would cost as much to differentiate); the errors
+    before and after are reported for every run. ``effects`` with
+    ``effect_params``: model extensions held fixed during the fit.
     """
+    spec = ModelSpec(material, drive, effects=frozenset(effects), effect_params=effect_params)
     rails = rails or sorted({r.rail for r in dataset.runs})
-    out_rails, per_run, spectra, seconds = {}, {}, {}, {}
+    out_rails, per_run, spectra, seconds, landscape = {}, {}, {}, {}, {}
     before_all, after_all = [], []
     for rail in rails:
         t0 = time.perf_counter()
         start = friction_csv_start(dataset, rail)
         data = prepare_rail(dataset, rail, run_in_s, band)
-        spread = np.array([[1.0, 1.0, 1.0], [1.1, 0.6, 1.0], [0.9, 1.4, 1.0], [1.0, 1.0, 0.3],
-                           [1.05, 1.2, 1.5], [0.95, 0.8, 0.6]])[:max(1, starts)]
-        cand = start[None] * spread
-        cand[:, 1] = np.where(np.abs(cand[:, 1]) < 0.02, 0.02 * np.sign(start[1] or 1.0), cand[:, 1])
-        sim = RailSimulator(model, data, material, drive, np.concatenate([cand * 1.6, cand * 0.5]))
+        cand = start_grid(start, starts)
+        theta_range = np.concatenate([cand * 1.6, cand * 0.5])
         if start[1] < 0:
-            theta, std3, _ = grid_search(sim, start, span=np.array([0.3 * start[0], 2.0 * abs(start[1]), 0.0]),
-                                         points=grid_points, rounds=grid_rounds, progress=progress)
-            std = std3
+            fit_data = data
+            sim = RailSimulator(model, data, spec, theta_range)
+            theta, std, _ = grid_search(sim, start, span=np.array([0.3 * start[0], 2.0 * abs(start[1]), 0.0]),
+                                        points=grid_points, rounds=grid_rounds, progress=progress)
             method = "grid search on band statistics (stick–slip)"
         else:
+            fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in data.runs])
+            fit_data = data.subset(fast) if fast.sum() >= 2 else data
+            sim = RailSimulator(model, fit_data, spec, theta_range)
             state = None if state_dir is None else state_dir / f".friction_{rail}_state.json"
-            theta, cov, _, _ = levenberg_marquardt(sim, cand, prior=start, prior_weight=prior_weight,
-                                                   iterations=iterations, state_file=state, progress=progress)
-            std = np.sqrt(np.clip(np.diag(cov), 0, None))
+            descent = levenberg_marquardt(sim, cand, descents=descents, prior=start, prior_weight=prior_weight,
+                                          iterations=iterations, state_file=state, progress=progress)
+            theta, std = descent.theta, np.sqrt(np.clip(np.diag(descent.cov), 0, None))
+            landscape[rail] = (cand, descent.start_costs)
             method = "Levenberg–Marquardt, forward-mode Jacobian"
+        if fit_data is not data:
+            sim = RailSimulator(model, data, spec, theta_range)
         psd = np.asarray(sim.psd(jnp.asarray(np.stack([start, theta]), jnp.float32)))
         e_before, e_after = sim.errors_db(psd[0]), sim.errors_db(psd[1])
         for r, b, a, pb, pa, pm in zip(data.runs, e_before, e_after, psd[0], psd[1], data.psd):
@@ -329,10 +447,11 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
         keys = ("mu0", "G_s_per_m", "H_m_per_N")
         out_rails[rail] = {k: float(v) for k, v in zip(keys, theta)} | {
             "std": {k: float(v) for k, v in zip(keys, std)}, "method": method,
-            "start": {k: float(v) for k, v in zip(keys, start)}}
+            "start": {k: float(v) for k, v in zip(keys, start)}, "fitted_runs": [r.run_id for r in fit_data.runs]}
         seconds[rail] = time.perf_counter() - t0
     rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
-    return FrictionFit(out_rails, {"before": rms(before_all), "after": rms(after_all)}, per_run, spectra, seconds)
+    return FrictionFit(out_rails, {"before": rms(before_all), "after": rms(after_all)}, per_run, spectra, seconds,
+                       landscape)
 
 
 def friction_figures(fit: FrictionFit, dataset: Dataset):
@@ -364,3 +483,25 @@ def friction_figures(fit: FrictionFit, dataset: Dataset):
     ax.set(xlabel="speed (m/s)", ylabel="μ", title="friction characteristic")
     ax.legend(fontsize=8)
     return fig_s, fig_m
+
+
+def loss_landscape_figure(fit: FrictionFit):
+    """The spectral loss over the start grid (μ0, G) of each gradient-fitted rail, with start and fit marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, max(1, len(fit.landscape)), figsize=(5 * max(1, len(fit.landscape)), 4),
+                             squeeze=False, constrained_layout=True)
+    for ax, (rail, (starts, loss)) in zip(axes[0], fit.landscape.items()):
+        mu, G = np.unique(starts[:, 0]), np.unique(starts[:, 1])
+        grid = np.asarray(loss, float).reshape(len(mu), len(G))
+        mesh = ax.pcolormesh(G, mu, grid, shading="nearest", cmap="viridis")
+        fig.colorbar(mesh, ax=ax, label="loss (Σ weighted dB²)")
+        r = fit.rails[rail]
+        ax.plot(r["start"]["G_s_per_m"], r["start"]["mu0"], "w^", label="friction.csv")
+        ax.plot(r["G_s_per_m"], r["mu0"], "r*", ms=10, label="fitted")
+        ax.set(xlabel="G (s/m)", ylabel="μ0", title=f"rail {rail}: loss over the start grid")
+        ax.legend(fontsize=7)
+    return fig

@@ -17,8 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import math
+import os
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -395,6 +400,57 @@ def _spread_over_devices(theta0: np.ndarray) -> jax.Array:
     return jax.device_put(theta0, NamedSharding(Mesh(np.array(devices), ("starts",)), PartitionSpec("starts")))
 
 
+STATE_VERSION = 1
+"""Format of the checkpoint folder of :func:`fit_hysteresis` (``manifest.json`` + ``batch_NNNNN.npz``)."""
+
+
+def _state_digest(problem: HysteresisProblem, settings: dict) -> str:
+    """Identifies what a checkpoint holds: the data, its preparation, and every setting that changes the result."""
+    h = hashlib.sha256(json.dumps({"version": STATE_VERSION, **settings}, sort_keys=True).encode())
+    for a in (problem.reference_si, problem.time_s, problem.strain_m, problem.force_N, problem.mask):
+        h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _write_npz_atomic(path: Path, **arrays) -> None:
+    """np.savez through a temporary file in the same folder and a rename: a batch file is whole or absent."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _open_checkpoint(folder: Path, digest: str, settings: dict, batches: int) -> set[int]:
+    """The finished batches in ``folder`` (made if missing); a folder of another fit is refused."""
+    manifest = folder / "manifest.json"
+    if manifest.exists():
+        try:
+            held = json.loads(manifest.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise RuntimeError(f"{manifest}: unreadable checkpoint manifest ({exc}); remove {folder}") from None
+        if held.get("digest") != digest:
+            raise RuntimeError(f"{folder} holds the state of a different hysteresis fit (other data or settings); "
+                               f"remove it or choose another output folder")
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        write_json_atomic({"digest": digest, "batches": batches, "settings": settings}, manifest)
+    done = set()
+    for i in range(batches):
+        f = folder / f"batch_{i:05d}.npz"
+        if f.exists():
+            try:
+                with np.load(f) as z:
+                    if {"theta", "cost", "adam_mse", "r", "jac"} <= set(z.files):
+                        done.add(i)
+            except (OSError, ValueError):  # not a whole file: compute the batch again
+                pass
+    return done
+
+
 def fit_hysteresis(
     data: HysteresisData | str | Path,
     *,
@@ -406,6 +462,9 @@ def fit_hysteresis(
     lm_steps: int = 15,
     learning_rate: float = 0.1,
     seed: int = 0,
+    batch_starts: int | None = None,
+    checkpoint: str | Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> HysteresisFit:
     """Fit p1–p5 to all tests of a sample jointly.
 
@@ -417,34 +476,72 @@ def fit_hysteresis(
             :data:`fitting.tensile.SMOOTHING_METHODS`.
         guess: p_ref, the centre of the starts and the scale of θ (default :data:`DEFAULT_GUESS`).
         spread: starts lie within p_ref/spread … p_ref·spread.
-        adam_steps, lm_steps: iterations of the two phases (Adam on every
-            k-th sample, see :data:`ADAM_SAMPLES_PER_TEST`).
+        adam_steps: iterations of the Adam phase (on every k-th sample, see
+            :data:`ADAM_SAMPLES_PER_TEST`).
+        lm_steps: iterations of the Levenberg–Marquardt phase (every sample).
         learning_rate: Adam's initial step in θ (cosine-decayed to 5 %).
         seed: of the Latin hypercube of starts.
+        batch_starts: run the starts this many at a time (default: all at
+            once); the last batch is padded with copies of its last start.
+        checkpoint: a folder for the fit's state: each finished batch is
+            saved there at once (atomically), and a fit started again with
+            the same data and settings computes only the batches that are
+            missing, with the same result as an uninterrupted fit.  A folder
+            holding another fit's state is refused (RuntimeError).
+        progress: called as ``progress(batches_done, batches)`` after each batch.
 
     Returns:
         The best start's parameters with standard deviations, correlations and RMSE.
+        With a checkpoint, ``fit_time_s`` counts only the batches computed by this call.
     """
     if not isinstance(data, HysteresisData):
         data = load_hysteresis(data)
     problem = HysteresisProblem.build(data, smoothing, guess)
     theta0 = start_points(starts, spread, seed)
+    size = starts if batch_starts is None else max(1, min(int(batch_starts), starts))
+    batches = -(-starts // size)
+    settings = {"starts": starts, "smoothing": smoothing, "spread": spread, "adam_steps": adam_steps,
+                "lm_steps": lm_steps, "learning_rate": learning_rate, "seed": seed, "batch_starts": size}
+    folder = None if checkpoint is None else Path(checkpoint)
+    done = _open_checkpoint(folder, _state_digest(problem, settings), settings, batches) if folder else set()
     stride = max(1, round(problem.time_s.shape[1] / ADAM_SAMPLES_PER_TEST))
+    results: dict[int, dict[str, np.ndarray]] = {}
+    compile_time = fit_time = fit_cpu = 0.0
     with jax.enable_x64(True):
         coarse, full = (tuple(jnp.asarray(a) for a in problem.arrays(k)) for k in (stride, 1))
-        args = (_spread_over_devices(theta0), jnp.float64(learning_rate), coarse, full)
-        tic = time.perf_counter()
-        solve = _solve.lower(*args, adam_steps=adam_steps, lm_steps=lm_steps).compile()
-        compile_time = time.perf_counter() - tic
-        tic, cpu = time.perf_counter(), time.process_time()
-        theta, cost, adam_mse, r, jac = jax.block_until_ready(solve(*args))
-        fit_time, fit_cpu = time.perf_counter() - tic, time.process_time() - cpu
-    cost = np.asarray(cost)
+        solve = None
+        for i in range(batches):
+            if i in done:
+                with np.load(folder / f"batch_{i:05d}.npz") as z:
+                    results[i] = {k: z[k] for k in z.files}
+                continue
+            part = theta0[i * size:(i + 1) * size]
+            padded = np.concatenate([part, np.repeat(part[-1:], size - len(part), axis=0)])
+            args = (_spread_over_devices(padded), jnp.float64(learning_rate), coarse, full)
+            if solve is None:
+                tic = time.perf_counter()
+                solve = _solve.lower(*args, adam_steps=adam_steps, lm_steps=lm_steps).compile()
+                compile_time = time.perf_counter() - tic
+            tic, cpu = time.perf_counter(), time.process_time()
+            theta, cost, adam_mse, r, jac = jax.block_until_ready(solve(*args))
+            fit_time += time.perf_counter() - tic
+            fit_cpu += time.process_time() - cpu
+            n = len(part)
+            results[i] = {"theta": np.asarray(theta)[:n], "cost": np.asarray(cost)[:n],
+                          "adam_mse": np.asarray(adam_mse)[:n], "r": np.asarray(r), "jac": np.asarray(jac)}
+            if folder is not None:
+                _write_npz_atomic(folder / f"batch_{i:05d}.npz", **results[i])
+            if progress is not None:
+                progress(i + 1, batches)
+    theta = np.concatenate([results[i]["theta"] for i in range(batches)])
+    cost = np.concatenate([results[i]["cost"] for i in range(batches)])
+    adam_mse = np.concatenate([results[i]["adam_mse"] for i in range(batches)])
     best = int(np.argmin(cost))
     if not np.isfinite(cost[best]):
         raise RuntimeError("every start of the hysteresis fit diverged")
-    return _result(problem, np.asarray(theta)[best], np.asarray(r), np.asarray(jac), cost / problem.n_samples,
-                   np.asarray(adam_mse), compile_time, fit_time, fit_cpu)
+    holder = results[best // size]  # the batch of the best start holds its residuals and Jacobian
+    return _result(problem, theta[best], holder["r"], holder["jac"], cost / problem.n_samples, adam_mse,
+                   compile_time, fit_time, fit_cpu)
 
 
 def _result(

@@ -12,9 +12,37 @@ rig-baseline's sample intervals costs up to 2.2 N RMS on the 1000 N tests.
 Richardson extrapolation), second order, under 0.006 N RMS on the same tests,
 without sub-stepping the record.
 
+**Material effects** (:data:`jaxchain.effects.MATERIAL_EFFECTS`) are switched
+on by a static set ``effects`` with their parameters in a
+:class:`jaxchain.params.EffectParams`; with ``effects`` empty every function
+here computes exactly (bit for bit) what it computed before effects existed.
+
+- ``maxwell2``: a second Maxwell arm (spring k3 in series with damper d3,
+  ``maxwell2_k_N_per_m``, ``maxwell2_d_Ns_per_m``) in parallel with each
+  element's Zener solid.  The element force is F = F_z + F_arm; the arm's force
+  is a second state, advanced by :func:`jaxchain.material.maxwell_arm_step`,
+  0 at the start.
+- ``stiffening``: k1 + p6·Δq⁺ (``stiffening_p6_N_per_m2``), through
+  ``zener_step(..., k1_extra=stiffening_k1(Δq, p6))``.  The strain E(Δq) that
+  the model carries has the same positive part as Δq (E = Δq in tension,
+  E < 0 in compression), so Δq⁺ is taken as E⁺.
+
+**Decision: the force-dependent coefficients k1 = p1 + p4·F⁺ and
+d2 = p3 + p5·F⁺ use the Zener part's own force F_z, not the element force
+F_z + F_arm** (as the conveyor stepper does, :func:`jaxchain.stepper.chain_step`):
+the Zener solid is the material p1–p5 describe, and the second arm is a
+parallel element with constant coefficients.  The combined state (F_z, F_arm)
+is advanced by the same step doubling as :func:`force_step` (one full and two
+half steps, 2·half − full), which keeps the update second-order accurate
+(the stiffening coefficient, frozen at the step start like F⁺, is corrected
+as the force-dependent ones are); the arm's own update is exact for a linear
+strain, so its extrapolation returns it unchanged up to rounding.
+
 The virtual testing machine drives the same model at a constant crosshead
 rate, reverses at f_max and f_min for a number of cycles, and records the
-displacement and force with noise, in the form of :class:`HysteresisTest`.
+displacement and force with noise, in the form of :class:`HysteresisTest`;
+it accepts ``effects`` too, so that synthetic data with an effect the fit is
+not told about can be made.
 
 SI units throughout.  :func:`sample_force` and :func:`virtual_tensile_test`
 switch float64 on inside; the traced building blocks (:func:`element_strain`,
@@ -31,8 +59,14 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
-from jaxchain.material import elastic_strain, zener_step
-from jaxchain.params import ZenerParams
+from jaxchain.effects import MATERIAL_EFFECTS, check_effects
+from jaxchain.material import (
+    elastic_strain,
+    maxwell_arm_step,
+    stiffening_k1,
+    zener_step,
+)
+from jaxchain.params import EffectParams, ZenerParams
 
 from .hysteresis_data import HysteresisTest
 
@@ -84,10 +118,75 @@ def force_step(force, strain_old, strain_new, dt_s, mat: ZenerParams):
     return 2.0 * half - full
 
 
-def force_history(mat: ZenerParams, dt_s, strain_m):
+def material_effects(effects) -> frozenset[str]:
+    """The static set of switched-on effects, checked: only effects of the element law.
+
+    Raises:
+        ValueError: an unknown name, or an effect that is not one of
+            :data:`jaxchain.effects.MATERIAL_EFFECTS` (a tensile test has no drive or friction).
+    """
+    names = check_effects(effects)
+    other = names - set(MATERIAL_EFFECTS)
+    if other:
+        raise ValueError(
+            f"the tensile model has only the material effects {list(MATERIAL_EFFECTS)}; got {sorted(other)}"
+        )
+    return names
+
+
+def _element_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects: frozenset[str],
+                  fx: EffectParams):
+    """One frozen-coefficient step of the element state (F_z, F_arm)."""
+    f_z, f_arm = state
+    k1_extra = stiffening_k1(strain_old, fx.stiffening_p6_N_per_m2) if "stiffening" in effects else 0.0
+    f_z = zener_step(f_z, strain_old, strain_new, dt_s, mat, k1_extra=k1_extra)
+    if "maxwell2" in effects:
+        f_arm = maxwell_arm_step(f_arm, strain_old, strain_new, dt_s, fx.maxwell2_k_N_per_m, fx.maxwell2_d_Ns_per_m)
+    return f_z, f_arm
+
+
+def element_state_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects: frozenset[str],
+                       effect_params: EffectParams):
+    """:func:`force_step` for an element with material effects: state (F_z, F_arm) after one interval.
+
+    The same step doubling, ``2·(two half steps) − (one full step)``, applied to
+    the combined state; the force-dependent coefficients use F_z (module
+    docstring), the element force is F_z + F_arm.
+
+    Args:
+        state: (F_z, F_arm) at the start, N, each shape (...); F_arm stays 0
+            unless ``maxwell2`` is on.
+        strain_old, strain_new: element strain E at the start and end, m, shape (...).
+        dt_s: interval in s, broadcastable to (...).
+        mat: Zener_M parameters (SI).
+        effects: switched-on material effects (static, :func:`material_effects`).
+        effect_params: their parameters (SI).
+
+    Returns:
+        (F_z, F_arm) at the end, N.
+    """
+    full = _element_step(state, strain_old, strain_new, dt_s, mat, effects, effect_params)
+    strain_mid = 0.5 * (strain_old + strain_new)
+    half = _element_step(state, strain_old, strain_mid, 0.5 * dt_s, mat, effects, effect_params)
+    half = _element_step(half, strain_mid, strain_new, 0.5 * dt_s, mat, effects, effect_params)
+    return tuple(2.0 * h - f for h, f in zip(half, full))
+
+
+def _effect_shape(effects: frozenset[str], fx: EffectParams) -> tuple[int, ...]:
+    """Broadcast shape of the parameters of the switched-on effects."""
+    shapes = []
+    if "maxwell2" in effects:
+        shapes += [jnp.shape(fx.maxwell2_k_N_per_m), jnp.shape(fx.maxwell2_d_Ns_per_m)]
+    if "stiffening" in effects:
+        shapes.append(jnp.shape(fx.stiffening_p6_N_per_m2))
+    return jnp.broadcast_shapes(*shapes) if shapes else ()
+
+
+def force_history(mat: ZenerParams, dt_s, strain_m, effects=frozenset(), effect_params: EffectParams | None = None):
     """Sample force over a record driven by a piecewise-linear strain, F(0) = 0.
 
-    A ``lax.scan`` of :func:`force_step` over the samples.
+    A ``lax.scan`` of :func:`force_step` over the samples (of
+    :func:`element_state_step` when material effects are on).
     Padding a record with ``dt = 0`` and constant strain leaves its force
     unchanged, so records of different lengths can share one array.
 
@@ -95,12 +194,19 @@ def force_history(mat: ZenerParams, dt_s, strain_m):
         mat: Zener_M parameters (SI); leaves scalars or broadcastable to (...).
         dt_s: sample intervals, shape (..., n − 1).
         strain_m: element strain E at the samples (:func:`element_strain`), shape (..., n).
+        effects: switched-on material effects, a static set (``()``: the base
+            model, computed exactly as without this argument).
+        effect_params: their parameters (SI; default :class:`EffectParams`, which change nothing).
 
     Returns:
-        Force in N, shape (..., n).
+        Element (= sample) force in N, F_z + F_arm, shape (..., n).
     """
     strain_m = jnp.asarray(strain_m)
     dt_s = jnp.asarray(dt_s)
+    effects = material_effects(effects)
+    if effects:
+        return _force_history_effects(mat, dt_s, strain_m, effects,
+                                      EffectParams() if effect_params is None else effect_params)
 
     def step(carry, x):
         force, strain_old = carry
@@ -114,7 +220,28 @@ def force_history(mat: ZenerParams, dt_s, strain_m):
     return jnp.concatenate([force0[..., None], jnp.moveaxis(forces, 0, -1)], axis=-1)
 
 
-def sample_force(mat: ZenerParams, time_s, displacement_m, sample_links: int) -> np.ndarray:
+def _force_history_effects(mat: ZenerParams, dt_s, strain_m, effects: frozenset[str], fx: EffectParams):
+    """:func:`force_history` with material effects: a scan of :func:`element_state_step`."""
+
+    def step(carry, x):
+        state, strain_old = carry
+        dt, strain_new = x
+        state = element_state_step(state, strain_old, strain_new, dt, mat, effects, fx)
+        return (state, strain_new), state[0] + state[1]
+
+    shape = jnp.broadcast_shapes(strain_m.shape[:-1], jnp.shape(mat.p1_N_per_m), _effect_shape(effects, fx))
+    force0 = jnp.zeros(shape, strain_m.dtype)
+    xs = (jnp.moveaxis(dt_s, -1, 0), jnp.moveaxis(strain_m[..., 1:], -1, 0))
+    _, forces = jax.lax.scan(step, ((force0, force0), jnp.broadcast_to(strain_m[..., 0], shape)), xs)
+    return jnp.concatenate([force0[..., None], jnp.moveaxis(forces, 0, -1)], axis=-1)
+
+
+def _as_float64(tree):
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), tree)
+
+
+def sample_force(mat: ZenerParams, time_s, displacement_m, sample_links: int, effects=frozenset(),
+                 effect_params: EffectParams | None = None) -> np.ndarray:
     """Predicted force of an n_s-link sample driven by a crosshead displacement.
 
     The test starts unstretched (F = 0); D moves linearly between samples.
@@ -124,15 +251,21 @@ def sample_force(mat: ZenerParams, time_s, displacement_m, sample_links: int) ->
         time_s: sample times, shape (n,).
         displacement_m: crosshead displacement D in m, shape (..., n).
         sample_links: n_s.
+        effects, effect_params: switched-on material effects and their
+            parameters (:func:`force_history`).
 
     Returns:
         Force in N, shape (..., n).
     """
+    effects = material_effects(effects)
     with jax.enable_x64(True):
         mat = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), mat)
         dt = jnp.diff(jnp.asarray(time_s, jnp.float64))
         strain = element_strain(jnp.asarray(displacement_m, jnp.float64), sample_links)
-        return np.asarray(force_history(mat, dt, strain))
+        if not effects:
+            return np.asarray(force_history(mat, dt, strain))
+        fx = _as_float64(EffectParams() if effect_params is None else effect_params)
+        return np.asarray(force_history(mat, dt, strain, effects, fx))
 
 
 # --------------------------------------------------------------------------- displacement
@@ -239,17 +372,28 @@ def drive_displacement(test: HysteresisTest, smoothing: str = "ramps") -> np.nda
 # --------------------------------------------------------------------------- testing machine
 
 
-@functools.partial(jax.jit, static_argnames=("sample_links", "samples", "ticks"))
-def _machine_chunk(state, mat, rate, f_min, f_max, reversals_total, tick_s, sample_links, samples, ticks):
-    """``samples`` samples of the machine at ``ticks`` control ticks per sample."""
+@functools.partial(jax.jit, static_argnames=("sample_links", "samples", "ticks", "effects"))
+def _machine_chunk(state, mat, rate, f_min, f_max, reversals_total, tick_s, sample_links, samples, ticks,
+                   effects=frozenset(), effect_params=None):
+    """``samples`` samples of the machine at ``ticks`` control ticks per sample.
+
+    The force state is F (no effects) or (F_z, F_arm); the controller watches
+    the element force F_z + F_arm.
+    """
+
+    def total(force):
+        return force[0] + force[1] if effects else force
 
     def tick(carry, _):
         disp, force, direction, reversals = carry
         disp_new = disp + direction * rate * tick_s
-        force = force_step(
-            force, element_strain(disp, sample_links), element_strain(disp_new, sample_links), tick_s, mat
-        )
-        turn = ((direction > 0) & (force >= f_max)) | ((direction < 0) & (force <= f_min))
+        strain_old, strain_new = element_strain(disp, sample_links), element_strain(disp_new, sample_links)
+        if effects:
+            force = element_state_step(force, strain_old, strain_new, tick_s, mat, effects, effect_params)
+        else:
+            force = force_step(force, strain_old, strain_new, tick_s, mat)
+        f = total(force)
+        turn = ((direction > 0) & (f >= f_max)) | ((direction < 0) & (f <= f_min))
         reversals = reversals + turn
         direction = jnp.where(turn, -direction, direction)
         direction = jnp.where(reversals >= reversals_total, 0.0, direction)
@@ -257,7 +401,7 @@ def _machine_chunk(state, mat, rate, f_min, f_max, reversals_total, tick_s, samp
 
     def sample(carry, _):
         carry, _ = jax.lax.scan(tick, carry, None, length=ticks)
-        return carry, (carry[0], carry[1], carry[3])
+        return carry, (carry[0], total(carry[1]), carry[3])
 
     return jax.lax.scan(sample, state, None, length=samples)
 
@@ -276,6 +420,8 @@ def virtual_tensile_test(
     test_id: str | None = None,
     ticks_per_sample: int = 8,
     max_samples: int = 1_000_000,
+    effects=frozenset(),
+    effect_params: EffectParams | None = None,
 ) -> HysteresisTest:
     """A cyclic tensile test on a virtual testing machine, with known parameters.
 
@@ -298,16 +444,23 @@ def virtual_tensile_test(
         test_id: name; default from rate and f_max as in the example data.
         ticks_per_sample: control ticks per recorded sample.
         max_samples: bound on the record length.
+        effects: material effects switched on in the sample (static set, subset
+            of :data:`jaxchain.effects.MATERIAL_EFFECTS`; default none: the base model).
+        effect_params: their parameters (SI; default :class:`EffectParams`).
 
     Returns:
         The test, in the form :func:`fitting.load_hysteresis` returns.
     """
     if not (rate_m_per_s > 0 and sample_interval_s > 0 and f_min_N < f_max_N and cycles >= 1):
         raise ValueError("need rate_m_per_s > 0, sample_interval_s > 0, f_min_N < f_max_N and cycles ≥ 1")
+    effects = material_effects(effects)
     chunk = 4096
     with jax.enable_x64(True):
         mat = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), mat)
-        state = (jnp.float64(0.0), jnp.float64(0.0), jnp.float64(1.0), jnp.int32(0))
+        force0 = (jnp.float64(0.0), jnp.float64(0.0)) if effects else jnp.float64(0.0)
+        extra = {"effects": effects, "effect_params": _as_float64(EffectParams() if effect_params is None
+                                                                   else effect_params)} if effects else {}
+        state = (jnp.float64(0.0), force0, jnp.float64(1.0), jnp.int32(0))
         disp, force, reversals = [np.zeros(1)], [np.zeros(1)], [np.zeros(1, np.int32)]
         total = 0
         while reversals[-1][-1] < 2 * cycles:
@@ -315,7 +468,7 @@ def virtual_tensile_test(
                 raise ValueError(f"the test did not finish {cycles} cycles within {max_samples} samples")
             state, (d, f, r) = _machine_chunk(
                 state, mat, rate_m_per_s, f_min_N, f_max_N, 2 * cycles, sample_interval_s / ticks_per_sample,
-                sample_links=sample_links, samples=chunk, ticks=ticks_per_sample,
+                sample_links=sample_links, samples=chunk, ticks=ticks_per_sample, **extra,
             )
             disp.append(np.asarray(d))
             force.append(np.asarray(f))

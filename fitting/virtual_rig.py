@@ -9,6 +9,7 @@ made.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import pandas as pd
 
 from jaxchain.io import write_csv_atomic
 from jaxchain.model import GRAVITY_M_S2, build_model
-from jaxchain.params import FrictionParams, ParameterSet
+from jaxchain.params import EffectParams, FrictionParams, ParameterSet
 from jaxchain.rig import DEFAULT_RIG_PATH, Rig, Run, load_rig
 from jaxchain.simulate import run_model
 
@@ -30,7 +31,8 @@ def run_id(speed_m_s: float, load_kg: float, rail: str, teeth: int) -> str:
 def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], *, duration_s: float,
                           noise_m_s2: float = 0.02, segment_links: int = 4, seed: int = 0,
                           rig_toml: Path = DEFAULT_RIG_PATH, friction_drift: dict[str, FrictionParams] | None = None,
-                          friction_noise: float = 0.004) -> Path:
+                          friction_noise: float = 0.004, effects: frozenset[str] = frozenset(),
+                          effect_params: EffectParams = EffectParams()) -> Path:
     """Simulate ``runs`` and write them as a dataset folder; returns its path.
 
     Args:
@@ -38,6 +40,8 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
         friction_drift: per rail, the characteristic friction.csv reports instead of
             the one in force (default: the one in force); measured at 0, 10, 30,
             50 kg and 0.05–0.30 m/s with ``friction_noise`` scatter.
+        effects, effect_params: model extensions in force during the runs
+            (:mod:`jaxchain.effects`); nothing in the files declares them.
     """
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -46,8 +50,8 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
     rng = np.random.default_rng(seed)
     model = build_model(rig, segment_links)
     for r in runs:
-        p = pset.for_run(r.speed_m_s, r.load_kg, r.rail, r.teeth)
-        rec = run_model(model, p, duration_s, progress=False).record
+        p = dataclasses.replace(pset.for_run(r.speed_m_s, r.load_kg, r.rail, r.teeth), effects=effect_params)
+        rec = run_model(model, p, duration_s, progress=False, effects=effects).record
         accel = rec.accel_m_s2.to_numpy() + rng.normal(scale=noise_m_s2, size=len(rec))
         write_csv_atomic(pd.DataFrame({"time_s": rec.time_s, "accel_m_s2": accel}), out / "runs" / f"{r.run_id}.csv")
     write_csv_atomic(pd.DataFrame([{"run_id": r.run_id, "speed_m_s": r.speed_m_s, "load_kg": r.load_kg,

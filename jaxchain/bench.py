@@ -351,7 +351,8 @@ def register(subparsers) -> None:
         description="Link-steps per second of the JAX stepper for B variants of an N-link chain, measured "
                     "side by side with a vectorised NumPy and a compiled Numba reference of the same model "
                     "(medians of repeats; compile times apart). Before JAX starts it sets XLA_FLAGS="
-                    f"--xla_force_host_platform_device_count=<cores> (one JAX CPU device per core: {os.cpu_count()} here) "
+                    f"--xla_force_host_platform_device_count=<cores> (one JAX CPU device per core: {os.cpu_count()} "
+                    "here) "
                     "unless XLA_FLAGS already names a device count. Run it on an idle machine.")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results as JSON")
     p.add_argument("--quick", action="store_true",

@@ -30,7 +30,7 @@ def _add_simulate(sub) -> None:
 
 
 def _simulate(args) -> int:
-    from .io import write_csv_atomic, save_figure_atomic
+    from .io import save_figure_atomic, write_csv_atomic
     from .rig import load_dataset
     from .simulate import simulate
 
@@ -40,7 +40,10 @@ def _simulate(args) -> int:
         if args.dataset is None:
             raise SystemExit("--run needs --dataset")
         ds = load_dataset(args.dataset)
-        run = ds.run(args.run_id)
+        try:
+            run = ds.run(args.run_id)
+        except KeyError as exc:
+            raise SystemExit(f"jaxchain simulate: error: {exc.args[0]}") from None
         measured = ds.record(args.run_id)
     elif args.speed is None or args.load is None:
         raise SystemExit("give --run RUN_ID, or --speed and --load (and --rail, --teeth)")
@@ -69,7 +72,8 @@ def _subcommand_registrars():
     """Modules that add their own subcommands (each has ``register(subparsers)``)."""
     import importlib
 
-    names = ["jaxchain.sweep", "fitting.cli_hysteresis", "fitting.cli_friction", "jaxchain.bench"]
+    names = ["jaxchain.sweep", "fitting.cli_hysteresis", "fitting.cli_friction", "fitting.cli_close_loop",
+             "jaxchain.bench"]
     mods = []
     for n in names:
         try:

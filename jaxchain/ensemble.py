@@ -4,8 +4,8 @@ A variant table (one row per variant, columns named after parameters, see
 :data:`VARIANT_COLUMNS`) is turned into one parameter pytree with leaves of
 shape (B,); :mod:`jaxchain.engine` runs it in chunks over all devices, and the
 records are reduced to metrics after run-in and Welch spectra on the host.
-Variants that diverge are flagged (``diverged``, ``diverged_at_s``) and their
-metrics are NaN; the others are unaffected.
+Variants that diverge are flagged (``diverged``, ``diverged_at_s``,
+``diverged_reason``) and their metrics are NaN; the others are unaffected.
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ class EnsembleResult:
             accel_rms_m_s2, accel_p2p_m_s2, speed_std_m_s, peak_inlet_force_N,
             mean_inlet_force_N, mean_drive_force_N, dominant_frequency_Hz,
             meshing_frequency_Hz, meshing_amp_h1_m_s2 … (RMS amplitude of the
-            line at k·f_z), diverged, diverged_at_s.
+            line at k·f_z), diverged, diverged_at_s, diverged_reason (empty
+            for a variant that did not diverge).
         frequency_Hz: spectrum frequencies, shape (F,).
         psd: acceleration PSD after run-in, (m/s²)²/Hz, shape (B, F), row i = variant i.
         dt_s: the common integration step.
@@ -84,7 +85,8 @@ def variant_params(pset: ParameterSet, base: dict, variants: pd.DataFrame) -> Mo
     missing = sorted(set(rails) - set(pset.friction))
     if missing:
         raise ValueError(f"rail(s) {missing} have no friction parameters (have {sorted(pset.friction)})")
-    per_rail = {k: np.array([float(getattr(pset.friction[r], k)) for r in rails]) for k in ("mu0", "G_s_per_m", "H_m_per_N")}
+    per_rail = {k: np.array([float(getattr(pset.friction[r], k)) for r in rails]) for k in ("mu0", "G_s_per_m",
+                                                                                            "H_m_per_N")}
     paper = pset.material.to_paper_units()
     mat = ZenerParams.from_paper_units(*(col(k, paper[k]) for k in paper))
     return ModelParams(
@@ -92,7 +94,8 @@ def variant_params(pset: ParameterSet, base: dict, variants: pd.DataFrame) -> Mo
         friction=FrictionParams(*(variants[k].to_numpy(float) if k in variants else per_rail[k]
                                   for k in ("mu0", "G_s_per_m", "H_m_per_N"))),
         drive=DriveParams(col("k_D_N_per_m", pset.drive.k_D_N_per_m), col("c_D_Ns_per_m", pset.drive.c_D_Ns_per_m)),
-        run=RunConditions(col("speed_m_s", base["speed_m_s"]), col("load_kg", base["load_kg"]), col("teeth", base["teeth"])),
+        run=RunConditions(col("speed_m_s", base["speed_m_s"]), col("load_kg", base["load_kg"]), col("teeth",
+                                                                                                    base["teeth"])),
         stiffness_scale=col("stiffness_scale", 1.0),
     )
 
@@ -169,6 +172,10 @@ def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in
     psd[bad] = np.nan
     metrics["diverged"] = bad
     metrics["diverged_at_s"] = np.where(bad, first_bad / fs, np.nan)
+    metrics["diverged_reason"] = [
+        f"non-finite state (NaN or inf) from t = {k / fs:.4f} s: metrics and spectrum masked as NaN" if b else ""
+        for b, k in zip(bad, first_bad)
+    ]
     return EnsembleResult(metrics, freq, psd, h)
 
 

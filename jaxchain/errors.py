@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 
 class DatasetError(ValueError):
     """A dataset file is malformed.
@@ -9,7 +11,7 @@ class DatasetError(ValueError):
     The message names the file, the field or row, and what was expected.
     """
 
-    def __init__(self, file: str, where: str | None, message: str):
+    def __init__(self, file: str | os.PathLike[str], where: str | None, message: str):
         self.file = str(file)
         self.where = where
         place = f"{self.file}" + (f", {where}" if where else "")

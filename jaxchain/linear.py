@@ -143,14 +143,18 @@ def highest_angular_frequency(model: ChainModel, p: ModelParams) -> float:
     """Upper bound of the chain's highest eigen-angular-frequency ω_max, rad/s, over all variants.
 
     Gershgorin bound of M⁻¹K for the stiffest element (k1 + k2 at 1.5× the
-    steady peak tension + 20 N) and the drive coupling: ω² ≤ (4k + K·k_D)/(K·m);
-    tight for a uniform chain, whose alternating mode has ω² = 4k/m.
+    steady peak tension + 20 N, plus the ``maxwell2`` arm's k3 and the
+    ``stiffening`` term p6·Δq at that tension) and the drive coupling:
+    ω² ≤ (4k + K·k_D)/(K·m); tight for a uniform chain, whose alternating mode
+    has ω² = 4k/m.
     """
     check_finite_params(p)
     q, _ = _batched_params(p)
     peak = 1.5 * np.maximum(np.max(steady_states(model, p)["force_N"], axis=0), 0.0) + 20.0
-    m, s1 = q.material, q.stiffness_scale
-    k = s1 * (m.p1_N_per_m + m.p2_N_per_m + m.p4_per_m * peak) / model.segment_links
+    m, s1, fx = q.material, q.stiffness_scale, q.effects
+    stiffening = np.maximum(fx.stiffening_p6_N_per_m2, 0.0) * peak / (s1 * m.p1_N_per_m)  # p6·Δq
+    k = (s1 * (m.p1_N_per_m + m.p2_N_per_m + m.p4_per_m * peak) + stiffening
+         + np.maximum(fx.maxwell2_k_N_per_m, 0.0)) / model.segment_links
     w2 = (4.0 * k + model.segment_links * q.drive.k_D_N_per_m) / model.mass_kg
     return float(np.sqrt(np.max(w2)))
 

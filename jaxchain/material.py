@@ -53,10 +53,10 @@ def elastic_strain(dq):
     return jnp.maximum(dq, 0.0) + ramp + eps * jnp.minimum(dq + w, 0.0)
 
 
-def zener_coefficients(force, mat: ZenerParams):
-    """k1, k2 (N/m) and d2 (N·s/m) at the element's current force (N)."""
+def zener_coefficients(force, mat: ZenerParams, k1_extra=0.0):
+    """k1, k2 (N/m) and d2 (N·s/m) at the element's current force (N); ``k1_extra`` adds to k1."""
     f_plus = jnp.maximum(force, 0.0)
-    k1 = mat.p1_N_per_m + mat.p4_per_m * f_plus
+    k1 = mat.p1_N_per_m + mat.p4_per_m * f_plus + k1_extra
     d2 = mat.p3_Ns_per_m + mat.p5_s_per_m * f_plus
     return k1, mat.p2_N_per_m, d2
 
@@ -84,7 +84,7 @@ def _phi_functions(x):
     return jnp.where(small, s1, phi1_exact), jnp.where(small, s2, (1.0 - phi1_exact) / xs)
 
 
-def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps: bool = False):
+def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps: bool = False, k1_extra=0.0):
     """Advance the element force over one step of length ``dt``.
 
     Exact solution of Ḟ = (k2/d2)(k1·E − F) + (k1 + k2)·Ė with the
@@ -101,11 +101,13 @@ def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps:
         small_steps: the caller guarantees h·k2/d2 < SERIES_LIMIT (true of the
             chain stepper, whose steps are ~10⁻⁴ s against τ ~ 0.4 s): skips the
             exact branch, which costs an expm1 per element.
+        k1_extra: added to k1 (N/m, broadcastable): the ``stiffening`` effect's
+            p6·Δq⁺ (:func:`stiffening_k1`).
 
     Returns:
         F at the end of the step, N, shape (...).
     """
-    k1, k2, d2 = zener_coefficients(force, mat)
+    k1, k2, d2 = zener_coefficients(force, mat, k1_extra)
     x = k2 / d2 * dt
     phi1, phi2 = _phi_series(x) if small_steps else _phi_functions(x)
     decay = 1.0 - x * phi1  # = e^{-x}
@@ -115,3 +117,27 @@ def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps:
         + (1.0 - decay) * k1 * strain_old
         + d_strain * ((k1 + k2) * phi1 + k1 * x * phi2)
     )
+
+
+def stiffening_k1(dq, p6_N_per_m2):
+    """The ``stiffening`` effect's addition to k1: p6·Δq⁺, N/m (Δq per link, m)."""
+    return p6_N_per_m2 * jnp.maximum(dq, 0.0)
+
+
+def maxwell_arm_step(arm_force, strain_old, strain_new, dt, k_N_per_m, d_Ns_per_m, small_steps: bool = False):
+    """Advance the force of a Maxwell arm (spring k in series with damper d) over one step.
+
+    Exact solution of Ḟ = k·Ė − (k/d)·F with E moving linearly over the step:
+    F' = F·e^−x + k·ΔE·φ1(x), x = h·k/d. The ``maxwell2`` effect's second arm,
+    in parallel with the element's Zener solid (its force adds to the element force).
+
+    Args:
+        arm_force: arm force at the start, N, shape (...).
+        strain_old, strain_new: element strain E at the start and end, m.
+        dt: step, s.
+        k_N_per_m, d_Ns_per_m: arm stiffness and damping per link (broadcastable).
+        small_steps: h·k/d < SERIES_LIMIT is guaranteed (series φ1 only).
+    """
+    x = k_N_per_m / d_Ns_per_m * dt
+    phi1 = _phi_series(x)[0] if small_steps else _phi_functions(x)[0]
+    return arm_force * (1.0 - x * phi1) + k_N_per_m * (strain_new - strain_old) * phi1

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ import numpy as np
 from .errors import DatasetError
 
 
+@typing.dataclass_transform(frozen_default=True)
 def _pytree(cls):
     """A frozen dataclass whose every field is a pytree leaf (or sub-tree)."""
     cls = dataclasses.dataclass(frozen=True)(cls)
@@ -48,7 +50,7 @@ class ZenerParams:
             p1_N_per_mm * 1e3, p2_N_per_mm * 1e3, p3_Ns_per_mm * 1e3, p4_per_mm * 1e3, p5_s_per_mm * 1e3
         )
 
-    def to_paper_units(self) -> dict[str, float]:
+    def to_paper_units(self) -> dict[str, np.ndarray]:
         """{'p1_N_per_mm': …, …}, the paper's units."""
         names = ("p1_N_per_mm", "p2_N_per_mm", "p3_Ns_per_mm", "p4_per_mm", "p5_s_per_mm")
         values = (self.p1_N_per_m, self.p2_N_per_m, self.p3_Ns_per_m, self.p4_per_m, self.p5_s_per_m)
@@ -82,11 +84,35 @@ class RunConditions:
 
 
 @_pytree
+class EffectParams:
+    """Parameters of every effect of :mod:`jaxchain.effects`, SI units; an effect not switched on ignores them.
+
+    The defaults are harmless (zero amplitudes, finite time constants), so an
+    effect switched on with default parameters changes nothing.
+    """
+
+    maxwell2_k_N_per_m: Any = 0.0
+    maxwell2_d_Ns_per_m: Any = 1.0e6
+    stiffening_p6_N_per_m2: Any = 0.0
+    ripple_amplitude: Any = 0.0
+    ripple_ratio: Any = 1.0
+    pitch_deviation_m: Any = 0.0
+    pitch_cavities: Any = 4.0
+    impact_N_s_per_m_s: Any = 0.0
+    stribeck_dmu: Any = 0.0
+    stribeck_v_s_m_s: Any = 0.02
+    fixed_ripple_amplitude: Any = 0.0
+    fixed_ripple_hz: Any = 1.0
+
+
+@_pytree
 class ModelParams:
     """Everything one simulated run depends on, as one pytree.
 
     ``friction`` is the characteristic of the rail the run uses.
     ``stiffness_scale`` multiplies p1, p2 (and p4) — the paper's stiffness variants.
+    ``effects`` holds the parameters of the model extensions (used only by
+    those switched on, :mod:`jaxchain.effects`).
     """
 
     material: ZenerParams
@@ -94,6 +120,7 @@ class ModelParams:
     drive: DriveParams
     run: RunConditions
     stiffness_scale: Any = 1.0
+    effects: EffectParams = EffectParams()
 
 
 def check_finite_params(p) -> None:

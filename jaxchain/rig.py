@@ -8,8 +8,11 @@ was expected.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import io
 import math
+import re
 import tomllib
 from functools import cached_property
 from pathlib import Path
@@ -53,7 +56,7 @@ class Section:
     @property
     def slide_curvature_per_m(self) -> float:
         """1/R for a bend whose chain slides on the inner guide (capstan), else 0."""
-        return 1.0 / self.radius_m if self.kind == "bend" and self.guide == "slide" else 0.0
+        return 1.0 / self.radius_m if self.kind == "bend" and self.guide == "slide" and self.radius_m else 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,18 +145,27 @@ class Dataset:
 
 
 def _get(table: dict, key: str, file: Path, where: str, kind: type | tuple, *, default=None, required=True):
+    """``table[key]`` checked to be of ``kind``; ``where`` names the table ('' for the top level)."""
+    if not isinstance(table, dict):
+        raise DatasetError(file, where, f"expected a table, got {table!r}")
+    place = f"{where}.{key}" if where else f"[{key}]" if kind is dict else key
     if key not in table:
         if required:
-            raise DatasetError(file, f"{where}.{key}", f"missing; expected {_kind_name(kind)}")
+            raise DatasetError(file, place, f"missing; expected {_kind_name(kind)}")
         return default
     value = table[key]
     ok = isinstance(value, kind) and not isinstance(value, bool)
     if kind in (float, (int, float)) and isinstance(value, int) and not isinstance(value, bool):
         ok = True
     if not ok:
-        raise DatasetError(file, f"{where}.{key}", f"expected {_kind_name(kind)}, got {value!r}")
-    if isinstance(value, float) and not math.isfinite(value):
-        raise DatasetError(file, f"{where}.{key}", f"expected a finite number, got {value!r}")
+        raise DatasetError(file, place, f"expected {_kind_name(kind)}, got {value!r}")
+    if kind in (float, (int, float)):
+        try:
+            number = float(value)
+        except OverflowError:
+            number = math.inf
+        if not math.isfinite(number):
+            raise DatasetError(file, place, f"expected a finite number, got {value!r}")
     return value
 
 
@@ -162,6 +174,8 @@ def _kind_name(kind) -> str:
         return "a string"
     if kind is int:
         return "an integer"
+    if kind is dict:
+        return "a table"
     return "a number"
 
 
@@ -245,23 +259,53 @@ def parse_rig(doc: dict, file: Path | str) -> Rig:
         raise DatasetError(file, "[[layout]]", f"expected exactly one 'drive' section, found {kinds.count('drive')}")
     if not any(s.carries_goods for s in layout):
         raise DatasetError(file, "[[layout]]", "expected a sliding section on the carry strand")
+    name = _get(doc, "name", file, "", str, default=file.parent.name, required=False)
+    description = _get(doc, "description", file, "", str, default="", required=False)
     return Rig(
-        name=str(doc.get("name", file.parent.name)),
-        description=str(doc.get("description", "")),
+        name=name,
+        description=description,
         links=links, pitch_m=pitch, link_mass_kg=mass, teeth=teeth, idler_teeth=idler_teeth,
         tracked_link=tracked, sample_rate_hz=rate, layout=layout, sample_links=sample_links, source=str(file),
     )
 
 
-def _read_toml(file: Path) -> dict:
+def read_text(file: Path) -> str:
+    """The text of a dataset file: UTF-8 (a byte-order mark is allowed), no NUL characters.
+
+    Every failure (missing, unreadable, not UTF-8, binary) is a :class:`DatasetError`
+    naming the file and, where there is one, the line.
+    """
+    file = Path(file)
     try:
-        return tomllib.loads(file.read_text(encoding="utf-8"))
+        raw = file.read_bytes()
     except FileNotFoundError:
         raise DatasetError(file, None, "file not found") from None
+    except IsADirectoryError:
+        raise DatasetError(file, None, "is a folder, expected a file") from None
+    except OSError as exc:
+        raise DatasetError(file, None, f"cannot be read ({exc.strerror or exc})") from None
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise DatasetError(file, "line 1", "UTF-16 text (byte-order mark); expected UTF-8")
+    try:
+        text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise DatasetError(file, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise DatasetError(file, f"line {line}", f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    nul = text.find("\x00")
+    if nul >= 0:
+        line = text.count("\n", 0, nul) + 1
+        raise DatasetError(file, f"line {line}", "NUL character: a binary file, or UTF-16 text? Expected UTF-8 text")
+    return text
+
+
+def _read_toml(file: Path) -> dict:
+    text = read_text(file)
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise DatasetError(file, None, f"not valid TOML: {exc}") from None
+        at = re.search(r"at line (\d+), column (\d+)", str(exc))
+        where = f"line {at[1]}, column {at[2]}" if at else "end of file" if "end of document" in str(exc) else None
+        raise DatasetError(file, where, f"not valid TOML: {exc}") from None
 
 
 def load_rig(path: str | Path | None = None) -> Rig:
@@ -277,95 +321,176 @@ def load_rig(path: str | Path | None = None) -> Rig:
 # ---------------------------------------------------------------- CSV files
 
 
-def read_csv(file: Path, required: dict[str, str]) -> pd.DataFrame:
-    """Read a CSV with a header; check the ``required`` columns ({name: 'text'|'number'}).
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+"""A decimal number as DATA.md allows it: '.' as decimal point, an optional exponent (no 'nan', 'inf', '1_0')."""
 
-    Numbers must parse and be finite; the error names the file, column and row
-    (1-based data row, the header not counted).
+_NUMBERS = re.compile(rf"(?>{_NUMBER.pattern}\n)*+")  # atomic: no backtracking over earlier cells
+
+
+def _column_numbers(file: Path, col: str, cells: list[str]) -> np.ndarray:
+    """Stripped cells → float64; the first cell that is not a finite decimal number is a DatasetError."""
+    joined = "".join(c + "\n" for c in cells)
+    if _NUMBERS.fullmatch(joined) is None or joined.count("\n") != len(cells):  # a cell holding a newline
+        row = next(i for i, c in enumerate(cells) if _NUMBER.fullmatch(c) is None)
+        raise DatasetError(file, f"column {col!r}, row {row + 1}", f"expected a finite number, got {cells[row]!r}")
+    values = np.array(cells, dtype=np.float64) if cells else np.zeros(0)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise DatasetError(file, f"column {col!r}, row {row + 1}", f"expected a finite number, got {cells[row]!r}")
+    return values
+
+
+def read_csv(file: Path, required: dict[str, str]) -> pd.DataFrame:
+    """Read a CSV with a header; check and return the ``required`` columns ({name: 'text'|'number'}).
+
+    The file must be UTF-8 text; every data row must have as many fields as
+    the header; blank lines are skipped.  Numbers must be finite decimal
+    numbers ('.' as decimal point); texts must not be empty.  Cells are
+    stripped of surrounding blanks.  Other columns are checked for their
+    field count only and not returned.  Every error is a :class:`DatasetError`
+    naming the file and the place: ``header``, ``row R (line L)`` or
+    ``column 'C', row R`` (R: 1-based data row, the header not counted).
+
+    Returns:
+        The required columns in the order given: numbers as float64, texts as str.
     """
+    file = Path(file)
+    text = read_text(file)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header: list[str] | None = None
+    rows: list[list[str]] = []
     try:
-        df = pd.read_csv(file, dtype=str, keep_default_na=False, encoding="utf-8")
-    except FileNotFoundError:
-        raise DatasetError(file, None, "file not found") from None
-    except UnicodeDecodeError as exc:
-        raise DatasetError(file, None, f"not UTF-8 text ({exc.reason})") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
-        raise DatasetError(file, None, f"not a CSV file with a header row: {exc}") from None
-    df.columns = [c.strip() for c in df.columns]
-    missing = [c for c in required if c not in df.columns]
+        for fields in reader:
+            if not fields:  # a blank line
+                continue
+            if header is None:
+                header = [f.strip() for f in fields]
+                continue
+            if len(fields) != len(header):
+                raise DatasetError(
+                    file, f"row {len(rows) + 1} (line {reader.line_num})",
+                    f"{len(fields)} field(s), the header has {len(header)}")
+            rows.append(fields)
+    except csv.Error as exc:
+        raise DatasetError(file, f"line {reader.line_num}", f"not a valid CSV line ({exc})") from None
+    if header is None:
+        raise DatasetError(file, None, "empty file; expected a CSV file with a header row")
+    if "" in header:
+        raise DatasetError(file, "header", f"empty column name in column {header.index('') + 1}; have {header}")
+    duplicated = sorted({c for c in header if header.count(c) > 1})
+    if duplicated:
+        raise DatasetError(file, "header", f"duplicate column names {duplicated}")
+    missing = [c for c in required if c not in header]
     if missing:
-        raise DatasetError(file, "header", f"missing column(s) {missing}; have {list(df.columns)}")
-    if df.columns.duplicated().any():
-        raise DatasetError(file, "header", f"duplicate column names {list(df.columns[df.columns.duplicated()])}")
+        raise DatasetError(file, "header", f"missing column(s) {missing}; have {header}")
     out = {}
     for col, kind in required.items():
-        raw = df[col].str.strip()
+        j = header.index(col)
+        cells = [r[j].strip() for r in rows]
         if kind == "number":
-            values = pd.to_numeric(raw, errors="coerce")
-            bad = ~np.isfinite(values.to_numpy(dtype=float))
-            if bad.any():
-                row = int(np.flatnonzero(bad)[0])
-                raise DatasetError(file, f"column {col!r}, row {row + 1}", f"expected a finite number, got {raw.iloc[row]!r}")
-            out[col] = values.to_numpy(dtype=float)
+            out[col] = _column_numbers(file, col, cells)
         else:
-            empty = raw == ""
-            if empty.any():
-                row = int(np.flatnonzero(empty.to_numpy())[0])
-                raise DatasetError(file, f"column {col!r}, row {row + 1}", "expected a non-empty text")
-            out[col] = raw.to_numpy()
-    return pd.DataFrame(out)
+            empty = [i for i, c in enumerate(cells) if not c]
+            if empty:
+                raise DatasetError(file, f"column {col!r}, row {empty[0] + 1}", "expected a non-empty text")
+            out[col] = np.array(cells, dtype=object)
+    return pd.DataFrame(out, index=pd.RangeIndex(len(rows)))
+
+
+_BAD_NAME_CHARS = re.compile(r'[/\\:*?"<>|\x00-\x1f]')
+
+MAX_SPEED_M_S = 10.0
+"""A nominal speed above this (m/s) in runs.csv or friction.csv is refused: a unit mistake (mm/s?)."""
+
+MAX_MU = 5.0
+"""A coefficient of friction above this in friction.csv is refused (a unit or column mistake)."""
+
+
+def _run_id_problem(run_id: str) -> str | None:
+    """Why ``run_id`` cannot name the record file runs/<run_id>.csv, or None."""
+    if run_id in (".", "..") or _BAD_NAME_CHARS.search(run_id):
+        return f"run id {run_id!r} cannot name a file runs/<run_id>.csv (no / \\ : * ? \" < > | or control characters)"
+    return None
 
 
 def load_runs(file: Path, rig: Rig, rails: set[str] | None) -> tuple[Run, ...]:
     """runs.csv, validated; ``rails``: rails with friction data (None: don't check)."""
-    df = read_csv(file, {"run_id": "text", "speed_m_s": "number", "load_kg": "number", "rail": "text", "teeth": "number"})
+    df = read_csv(file, {"run_id": "text", "speed_m_s": "number", "load_kg": "number", "rail": "text",
+                         "teeth": "number"})
     runs = []
-    seen = set()
+    seen: dict[str, int] = {}
     for i, row in enumerate(df.itertuples(index=False)):
-        where = lambda col: f"column {col!r}, row {i + 1}"  # noqa: E731
+        def where(col: str, row_number: int = i + 1) -> str:
+            return f"column {col!r}, row {row_number}"
+
         if row.run_id in seen:
-            raise DatasetError(file, where("run_id"), f"duplicate run id {row.run_id!r}")
-        seen.add(row.run_id)
-        if row.speed_m_s <= 0:
-            raise DatasetError(file, where("speed_m_s"), f"expected a positive speed, got {row.speed_m_s}")
+            raise DatasetError(file, where("run_id"),
+                               f"duplicate run id {row.run_id!r} (first on row {seen[row.run_id]})")
+        seen[row.run_id] = i + 1
+        problem = _run_id_problem(row.run_id)
+        if problem:
+            raise DatasetError(file, where("run_id"), problem)
+        if not 0 < row.speed_m_s <= MAX_SPEED_M_S:
+            raise DatasetError(file, where("speed_m_s"),
+                               f"expected a positive speed of at most {MAX_SPEED_M_S:g} m/s, got {row.speed_m_s!r}")
         if row.load_kg < 0:
-            raise DatasetError(file, where("load_kg"), f"expected a goods mass ≥ 0, got {row.load_kg}")
+            raise DatasetError(file, where("load_kg"), f"expected a goods mass ≥ 0, got {row.load_kg!r}")
         if row.teeth != int(row.teeth) or row.teeth < MIN_TEETH:
-            raise DatasetError(file, where("teeth"), f"expected a whole number of at least {MIN_TEETH} teeth, got {row.teeth}")
+            raise DatasetError(file, where("teeth"),
+                               f"expected a whole number of at least {MIN_TEETH} teeth, got {row.teeth!r}")
         if rails is not None and row.rail not in rails:
-            raise DatasetError(file, where("rail"), f"rail {row.rail!r} has no friction data (friction.csv has {sorted(rails)})")
+            raise DatasetError(file, where("rail"),
+                               f"rail {row.rail!r} has no friction data (friction.csv has {sorted(rails)})")
         runs.append(Run(str(row.run_id), float(row.speed_m_s), float(row.load_kg), str(row.rail), int(row.teeth)))
     return tuple(runs)
 
 
 def load_friction(file: Path) -> pd.DataFrame:
-    """friction.csv: columns rail, load_kg, speed_m_s, mu (extra columns kept)."""
+    """friction.csv: columns rail, load_kg, speed_m_s, mu (other columns are not returned)."""
     df = read_csv(file, {"rail": "text", "load_kg": "number", "speed_m_s": "number", "mu": "number"})
-    for col, lo in (("load_kg", 0.0), ("speed_m_s", 0.0), ("mu", 0.0)):
-        bad = df[col].to_numpy() < lo
+    for col, lo, hi in (("load_kg", 0.0, math.inf), ("speed_m_s", 0.0, MAX_SPEED_M_S), ("mu", 0.0, MAX_MU)):
+        values = df[col].to_numpy()
+        bad = (values < lo) | (values > hi)
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
-            raise DatasetError(file, f"column {col!r}, row {row + 1}", f"expected a value ≥ {lo}, got {df[col].iloc[row]}")
+            expected = f"a value ≥ {lo:g}" + (f" and ≤ {hi:g}" if math.isfinite(hi) else "")
+            raise DatasetError(file, f"column {col!r}, row {row + 1}",
+                               f"expected {expected}, got {float(values[row])!r}")
     return df
 
 
+MAX_GAP_SAMPLES = 1.5
+"""A step of the record's time above this many median sample intervals is a gap (missing rows)."""
+
+
 def load_record(file: Path, sample_rate_hz: float | None = None) -> pd.DataFrame:
-    """An acceleration record: columns time_s (strictly increasing), accel_m_s2.
+    """An acceleration record: columns time_s (strictly increasing, evenly spaced), accel_m_s2.
 
     With ``sample_rate_hz``, the record's own rate must agree with it within 1 %.
+    A step of time_s longer than :data:`MAX_GAP_SAMPLES` sample intervals (rows
+    missing) is refused.
     """
     df = read_csv(file, {"time_s": "number", "accel_m_s2": "number"})
     t = df["time_s"].to_numpy()
     if len(t) < 2:
-        raise DatasetError(file, None, f"expected at least 2 samples, got {len(t)}")
+        raise DatasetError(file, "column 'time_s'", f"expected at least 2 samples, got {len(t)}")
     steps = np.diff(t)
     if (steps <= 0).any():
         row = int(np.flatnonzero(steps <= 0)[0]) + 1
         raise DatasetError(file, f"column 'time_s', row {row + 1}", f"time not increasing ({t[row - 1]} then {t[row]})")
+    interval = float(np.median(steps))
+    gaps = steps > MAX_GAP_SAMPLES * interval
+    if gaps.any():
+        row = int(np.flatnonzero(gaps)[0]) + 1
+        raise DatasetError(file, f"column 'time_s', row {row + 1}",
+                           f"gap in the record: {steps[row - 1]:.6g} s after {t[row - 1]!r} where the sample interval "
+                           f"is {interval:.6g} s (rows missing?)")
     if sample_rate_hz is not None:
-        rate = 1.0 / float(np.median(steps))
+        rate = 1.0 / interval
         if abs(rate - sample_rate_hz) > 0.01 * sample_rate_hz:
-            raise DatasetError(file, "column 'time_s'", f"sample rate {rate:.4g} Hz disagrees with dataset.toml's {sample_rate_hz:g} Hz")
+            raise DatasetError(file, "column 'time_s'",
+                               f"sample rate {rate:.4g} Hz disagrees with dataset.toml's {sample_rate_hz:g} Hz")
     return df
 
 

@@ -89,9 +89,9 @@ def _compiled_advance(model: ChainModel, cfg: StepperConfig, blocks: int):
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled_record(model: ChainModel, h: float, energy: bool, link_axis: int):
+def _compiled_record(model: ChainModel, h: float, energy: bool, link_axis: int, effects: frozenset[str] = frozenset()):
     def fn(p, st):
-        out = record(model, p, st, h, link_axis)
+        out = record(model, p, st, h, link_axis, effects)
         if energy:
             out.update(energies(model, p, st, h, link_axis))
         return out
@@ -119,8 +119,12 @@ def broadcast_params(p: ModelParams, batch: int, dtype, link_axis: int = 0) -> M
 
 def run_model(model: ChainModel, p: ModelParams, duration_s: float, *, dt_s: float | None = None,
               float64: bool = False, field_every: int = 0, energy: bool = False,
-              progress: bool | None = None, check_finite: bool = True) -> SimulationResult:
+              progress: bool | None = None, check_finite: bool = True,
+              effects: frozenset[str] = frozenset()) -> SimulationResult:
     """Simulate ``duration_s`` of B variants of ``model`` from rest.
+
+    ``effects`` switches on model extensions (:mod:`jaxchain.effects`) with the
+    parameters in ``p.effects``.
 
     Raises:
         UnstableTimeStepError: ``dt_s`` beyond the stability limit.
@@ -130,10 +134,11 @@ def run_model(model: ChainModel, p: ModelParams, duration_s: float, *, dt_s: flo
     if duration_s <= 0:
         raise ValueError(f"duration_s must be positive, got {duration_s}")
     with jax.enable_x64(bool(float64)):
-        return _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite)
+        return _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite,
+                    frozenset(effects))
 
 
-def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite):
+def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite, effects):
     dtype = jnp.float64 if float64 else jnp.float32
     B = batch_size(p)
     h, M, limit = choose_time_step(model, p, dt_s)
@@ -144,11 +149,11 @@ def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, che
         chunk = max(field_every, chunk // field_every * field_every)
     ax = 1 if B < SMALL_BATCH else 0
     cfg = StepperConfig(dt_s=h, steps_per_sample=M, field_every=field_every, energy=energy,
-                        link_axis=ax, small_relaxation=relaxation_is_small(p, h))
+                        link_axis=ax, small_relaxation=relaxation_is_small(p, h), effects=effects)
     pb = broadcast_params(p, B, dtype, ax)
     sections = logger_filter(fs, h).shape[0]
     state = initial_state(model, B, sections, dtype, ax)
-    first = _compiled_record(model, h, False, ax)(pb, state)
+    first = _compiled_record(model, h, False, ax, effects)(pb, state)
     pieces = {k: [np.asarray(v)[None]] for k, v in first.items()}
     done = 1
     show = progress if progress is not None else samples * M * model.segments * B > 2e8
@@ -182,7 +187,7 @@ def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, che
                   "force_N": as_nb(out["force_N"][:frames]), "speed_m_s": as_nb(out["speed_field_m_s"][:frames])}
     en = None
     if energy:
-        fin = _compiled_record(model, h, True, ax)(pb, state)
+        fin = _compiled_record(model, h, True, ax, effects)(pb, state)
         w = np.asarray(state.work)
         en = {"drive_work_J": w[0], "friction_work_J": w[1], "damper_loss_J": w[2],
               "kinetic_J": np.asarray(fin["kinetic_J"]), "elastic_J": np.asarray(fin["elastic_J"]),

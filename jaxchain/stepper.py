@@ -29,8 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .drive import polygon_motion, reference_speed, reference_travel
+from .effects import check_effects, drive_motion, impact_force, stribeck_rise
 from .layout import section_properties
-from .material import SERIES_LIMIT, elastic_strain, zener_step
+from .material import SERIES_LIMIT, elastic_strain, maxwell_arm_step, stiffening_k1, zener_step
 from .model import FRICTION_REG_SPEED_M_S, GRAVITY_M_S2, ChainModel
 from .params import ModelParams, ZenerParams
 from .sensor import filter_step, logger_filter
@@ -52,6 +53,8 @@ class StepperConfig:
         link_axis: axis of the links in the state arrays: 0 for (segments, variants),
             fastest for many variants (the per-link work vectorises across them);
             1 for (variants, segments), fastest for a few.
+        effects: names of the switched-on model extensions (:mod:`jaxchain.effects`);
+            empty: the base model.
     """
 
     dt_s: float
@@ -61,6 +64,10 @@ class StepperConfig:
     link_axis: int = 0
     small_relaxation: bool = False
     checkpoint_samples: bool = False
+    effects: frozenset[str] = frozenset()
+
+    def __post_init__(self):
+        object.__setattr__(self, "effects", check_effects(self.effects))
 
 
 class ChainState(NamedTuple):
@@ -73,7 +80,9 @@ class ChainState(NamedTuple):
     acceleration, m/s², (B,); step: steps taken (scalar int);
     first_bad, bad_link: first sample with a non-finite value and the segment
     where it appeared, −1 while finite, (B,); work: accumulated work of drive,
-    friction and dampers, J, (3, B) (zeros unless energy is on).
+    friction and dampers, J, (3, B) (zeros unless energy is on); arm2: force of
+    the ``maxwell2`` effect's second arm, N, shaped like ``force`` (part of it;
+    zeros unless that effect is on).
     """
 
     u: jax.Array
@@ -86,6 +95,7 @@ class ChainState(NamedTuple):
     first_bad: jax.Array
     bad_link: jax.Array
     work: jax.Array
+    arm2: jax.Array
 
 
 def initial_state(model: ChainModel, batch: int, sections: int, dtype, link_axis: int = 0) -> ChainState:
@@ -94,7 +104,7 @@ def initial_state(model: ChainModel, batch: int, sections: int, dtype, link_axis
     z = jnp.zeros(shape, dtype)
     minus = -jnp.ones((batch,), jnp.int32)
     return ChainState(z, z, z, z, jnp.zeros((sections, 2, batch), dtype), jnp.zeros((batch,), dtype),
-                      jnp.zeros((), jnp.int32), minus, minus, jnp.zeros((3, batch), dtype))
+                      jnp.zeros((), jnp.int32), minus, minus, jnp.zeros((3, batch), dtype), z)
 
 
 def relaxation_is_small(p: ModelParams, dt_s: float) -> bool:
@@ -132,7 +142,8 @@ def per_link(values: np.ndarray, link_axis: int, dtype):
     return v[:, None] if link_axis == 0 else v[None, :]
 
 
-def segment_loads(model: ChainModel, p: ModelParams, t, u, v, force, link_axis: int = 0) -> _Loads:
+def segment_loads(model: ChainModel, p: ModelParams, t, u, v, force, link_axis: int = 0,
+                  effects: frozenset[str] = frozenset()) -> _Loads:
     """Forces on every segment at time t for displacements u, speeds v, element forces F.
 
     Parameter leaves broadcast against the state: shape (B,) for link_axis 0, (B, 1) for 1.
@@ -149,6 +160,8 @@ def segment_loads(model: ChainModel, p: ModelParams, t, u, v, force, link_axis: 
     normal = bc["rail"] * mass * GRAVITY_M_S2 + bc["slide_curvature_per_m"] * P * pressing
     fr = p.friction
     mu = fr.mu0 + fr.G_s_per_m * jnp.abs(v) + fr.H_m_per_N * load_per_m
+    if "stribeck" in effects:
+        mu = mu + stribeck_rise(p.effects, v)
     slip = jnp.tanh(v / FRICTION_REG_SPEED_M_S)
     resist = mu * normal
     if model.layout.has_brake:
@@ -156,9 +169,13 @@ def segment_loads(model: ChainModel, p: ModelParams, t, u, v, force, link_axis: 
     friction = -resist * slip
     friction_damping = resist * (1.0 - slip * slip) / FRICTION_REG_SPEED_M_S
     offset, v_c = polygon_motion(t, run.speed_m_s, model.rig.pitch_m, run.teeth)
+    extra_offset, extra_speed = drive_motion(effects, p.effects, t, run.speed_m_s, model.rig.pitch_m, run.teeth)
     k_drive = bc["drive"] * (K * p.drive.k_D_N_per_m)
     c_drive = bc["drive"] * (K * p.drive.c_D_Ns_per_m)
-    drive = k_drive * (offset - u) + c_drive * (v_c - v)
+    drive = k_drive * (offset + extra_offset - u) + c_drive * (v_c + extra_speed - v)
+    if "meshing_impact" in effects:  # on the held links, in proportion to how firmly each is held
+        held = bc["drive"] / jnp.sum(bc["drive"], axis=link_axis, keepdims=True)
+        drive = drive + held * impact_force(p.effects, t, run.speed_m_s, model.rig.pitch_m)
     total = force - force_prev + friction + drive
     return _Loads(mass, total, friction_damping + c_drive, friction, friction_damping, drive, c_drive)
 
@@ -170,14 +187,23 @@ def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelP
     dtype = state.u.dtype
     t = state.step.astype(dtype) * h
     ax = cfg.link_axis
-    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax)
+    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax, cfg.effects)
     dv = h * loads.force / (loads.mass + h * loads.damping)
     v_new = state.v + dv
     u_new = state.u + h * (v_new - reference_speed(t + 0.5 * h, p.run.speed_m_s))
     dq = (jnp.take(u_new, model.next_index, axis=ax) - u_new) / model.segment_links
     strain_new = elastic_strain(dq)
     mat = scaled_material(p)
-    force_new = zener_step(state.force, state.strain, strain_new, h, mat, cfg.small_relaxation)
+    fx = p.effects
+    k1_extra = stiffening_k1(dq, fx.stiffening_p6_N_per_m2) if "stiffening" in cfg.effects else 0.0
+    if "maxwell2" in cfg.effects:  # the element force is the Zener solid's plus the second arm's
+        arm2 = maxwell_arm_step(state.arm2, state.strain, strain_new, h, fx.maxwell2_k_N_per_m,
+                                fx.maxwell2_d_Ns_per_m)
+        force_new = zener_step(state.force - state.arm2, state.strain, strain_new, h, mat, cfg.small_relaxation,
+                               k1_extra) + arm2
+    else:
+        arm2 = state.arm2
+        force_new = zener_step(state.force, state.strain, strain_new, h, mat, cfg.small_relaxation, k1_extra)
     tr = model.tracked
     filt, accel = filter_step(sos, state.filt, jnp.take(dv, tr, axis=ax) / h)
     work = state.work
@@ -190,14 +216,15 @@ def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelP
         w_damp = jnp.sum(model.segment_links * f_maxwell**2 / d2, axis=ax)
         work = work + h * jnp.stack([w_drive, w_fric, w_damp])
     return ChainState(u_new, v_new, force_new, strain_new, filt, accel, state.step + 1,
-                      state.first_bad, state.bad_link, work)
+                      state.first_bad, state.bad_link, work, arm2)
 
 
-def record(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0) -> dict[str, jax.Array]:
+def record(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0,
+           effects: frozenset[str] = frozenset()) -> dict[str, jax.Array]:
     """Sensor-rate outputs of a state, each shape (B,)."""
     t = state.step.astype(state.u.dtype) * h
     ax = link_axis
-    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax)
+    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax, effects)
     # tractive force entering the drive: the element one blend width ahead of the
     # inlet (outside the held links), interpolated between its two neighbours
     P, n = model.pitch_m, model.segments
@@ -263,7 +290,7 @@ def advance(model: ChainModel, cfg: StepperConfig, p: ModelParams, state: ChainS
     def one_sample(st, k):
         st, _ = jax.lax.scan(one_step, st, None, length=M)
         st = _check_finite(st, k + 1, cfg.link_axis)
-        return st, record(model, p, st, h, cfg.link_axis)
+        return st, record(model, p, st, h, cfg.link_axis, cfg.effects)
 
     if cfg.checkpoint_samples:
         one_sample = jax.checkpoint(one_sample)
@@ -292,6 +319,6 @@ def simulate_records(model: ChainModel, cfg: StepperConfig, p: ModelParams, batc
     """
     sos = logger_filter(model.rig.sample_rate_hz, cfg.dt_s)
     state = initial_state(model, batch, sos.shape[0], dtype, cfg.link_axis)
-    first = record(model, p, state, cfg.dt_s, cfg.link_axis)
+    first = record(model, p, state, cfg.dt_s, cfg.link_axis, cfg.effects)
     _, rec = advance(model, cfg, p, state, 0, samples - 1)
     return {k: jnp.concatenate([first[k][None], rec[k]]) for k in rec}

@@ -113,7 +113,8 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
         run[k] = v
     grid = doc.get("grid", {})
     axes = {k: _axis(k, v, path, "grid") for k, v in grid.items()}
-    table = pd.DataFrame(list(itertools.product(*axes.values())), columns=list(axes)) if axes else pd.DataFrame(index=[0])
+    table = pd.DataFrame(list(itertools.product(*axes.values())),
+                         columns=list(axes)) if axes else pd.DataFrame(index=[0])
     lists = {k: _axis(k, v, path, "list") for k, v in doc.get("list", {}).items()}
     if lists:
         lengths = {len(v) for v in lists.values()}

@@ -5,8 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxchain.drive import (meshing_frequency, pitch_radius, polygon_fluctuation, polygon_motion,
-                            reference_speed, reference_travel, speed_ramp)
+from jaxchain.drive import (
+    meshing_frequency,
+    pitch_radius,
+    polygon_fluctuation,
+    polygon_motion,
+    reference_speed,
+    reference_travel,
+    speed_ramp,
+)
 
 PITCH = 0.0335
 

@@ -22,7 +22,8 @@ SCRIPTS = {
     "natural_frequency_shifts": ["natural_frequency_shifts"],
     "stability_map": ["stability_map", "simulated_checks", "simulated_rms_history"],
 }
-FIGURES = {"natural_frequency_shifts": ["natural_frequency_shifts"], "stability_map": ["stability_map", "simulated_checks"]}
+FIGURES = {"natural_frequency_shifts": ["natural_frequency_shifts"], "stability_map": ["stability_map",
+                                                                                       "simulated_checks"]}
 LINE = re.compile(r"^(PASS|FAIL)  \[[^\]]+\] .+: .*\d", re.MULTILINE)
 
 

@@ -37,7 +37,7 @@ def test_friction_csv_start_is_the_drifted_plane(virtual):
 def test_recovers_friction_from_spectra(virtual, rail, tol_g, tol_mu, tmp_path):
     ds, pset = virtual
     fit = fit_friction(ds, pset.material, pset.drive, build_model(ds.rig, K), rails=[rail], run_in_s=5.0,
-                       starts=2, iterations=4, grid_points=5, grid_rounds=3, state_dir=tmp_path, progress=False)
+                       starts=3, iterations=4, grid_points=5, grid_rounds=3, state_dir=tmp_path, progress=False)
     r, truth = fit.rails[rail], TRUTH[rail]
     assert np.sign(r["G_s_per_m"]) == np.sign(truth.G_s_per_m)
     assert r["G_s_per_m"] == pytest.approx(truth.G_s_per_m, rel=tol_g)

@@ -35,7 +35,7 @@ def test_builtin_rig_is_the_u_layout():
     (lambda t: t.replace("link_mass_kg = 0.034", "link_mass_kg = -1.0"), r"\[chain\]\.link_mass_kg", "positive"),
     (lambda t: t.replace("teeth = 12", "teeth = 5", 1), r"\[drive\]\.teeth", "at least 6 teeth"),
     (lambda t: t.replace("pitch_m = 0.0335", 'pitch_m = "a"'), r"\[chain\]\.pitch_m", "expected a number"),
-    (lambda t: t.replace("[sensor]", "[sensorx]"), r"\.sensor", "missing"),
+    (lambda t: t.replace("[sensor]", "[sensorx]"), r"\[sensor\]", "missing"),
 ])
 def test_bad_dataset_toml_is_named(tmp_path, edit, where, expected):
     d = _copy_rig(tmp_path, edit)
@@ -47,7 +47,7 @@ def test_bad_dataset_toml_is_named(tmp_path, edit, where, expected):
 
 def test_invalid_toml_is_named(tmp_path):
     d = _copy_rig(tmp_path, lambda t: t + "\n[[layout]\n")
-    with pytest.raises(DatasetError, match="dataset.toml: not valid TOML"):
+    with pytest.raises(DatasetError, match=r"dataset\.toml, line 67, column 9: not valid TOML"):
         load_rig(d)
 
 

@@ -6,8 +6,17 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from jaxchain import (DriveParams, FrictionParams, SimulationDiverged, UnstableTimeStepError, ZenerParams,
-                      build_model, load_params, load_rig, natural_frequencies)
+from jaxchain import (
+    DriveParams,
+    FrictionParams,
+    SimulationDiverged,
+    UnstableTimeStepError,
+    ZenerParams,
+    build_model,
+    load_params,
+    load_rig,
+    natural_frequencies,
+)
 from jaxchain.drive import reference_travel
 from jaxchain.linear import steady_state, stiffness_matrix
 from jaxchain.model import GRAVITY_M_S2

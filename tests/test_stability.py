@@ -9,8 +9,17 @@ import pytest
 
 from jaxchain import FrictionParams, RunConditions, build_model, load_params, load_rig, natural_frequencies
 from jaxchain.simulate import run_model
-from jaxchain.stability import (bisect_sign_change, critical_gradient, critical_gradients, eigenvalues, friction_force,
-                                growth_rates, jacobian, modal_frequencies, vibration_growth_rates)
+from jaxchain.stability import (
+    bisect_sign_change,
+    critical_gradient,
+    critical_gradients,
+    eigenvalues,
+    friction_force,
+    growth_rates,
+    jacobian,
+    modal_frequencies,
+    vibration_growth_rates,
+)
 
 RIG = load_rig()
 PARAMS = load_params()

@@ -1,0 +1,471 @@
+"""Close the loop with measured data: residual → missing effect → extended model → error before and after.
+
+The pipeline of ``jaxchain close-loop`` (one phase after another, each saved
+so an interrupted run resumes where it stopped):
+
+1. **Material.** With hysteresis tests: the base fit of p1–p5, its residual
+   analysed, material effects of the catalog (``maxwell2``, ``stiffening``)
+   added where a penalised criterion accepts them
+   (:func:`fitting.material_effects.diagnose_material`).
+2. **Friction.** Each rail's μ0, G, H fitted to the runs' spectra with the
+   material of phase 1 (:func:`fitting.friction.fit_friction`), or taken from
+   friction.csv (``fit_friction=False``).
+3. **Residual lines.** Measured minus simulated spectra of the runs on
+   steady-sliding rails (stick–slip records are chaotic; their residual says
+   little), their lines followed across runs (:mod:`fitting.run_residuals`).
+4. **Candidates.** The lines' signatures rank the run-side effects
+   (:data:`SIGNATURES`). The top candidates' parameters are fitted by
+   Levenberg–Marquardt through the simulator, from several starts simulated
+   at once; the order-type parameter (gear ratio, cavities) is read off the
+   line and held. An effect is added only if it lowers the BIC by more than
+   ``min_bic_gain`` *and* the spectral error of the runs by ``min_error_drop``;
+   then the lines are found again from the extended model and the next effect
+   is sought (effects one after another).
+5. **Report.** The spectral error before and after, the effects with their
+   parameters, evidence and criterion gain, and every remaining line that no
+   effect explains — with its frequency, strength and order behaviour.
+
+BIC of the spectral fit: n_eff·ln(RSS/n_eff) + k·ln(n_eff), RSS the sum of the
+weighted squared dB residuals of the fitted runs and n_eff half the number of
+weighted bins (Hann-windowed Welch bins are correlated with their neighbours).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxchain.effects import CATALOG
+from jaxchain.io import save_figure_atomic, write_json_atomic
+from jaxchain.model import ChainModel
+from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams
+from jaxchain.rig import Dataset
+
+from .friction import FRICTION_NAMES, ModelSpec, RailRuns, RailSimulator, fit_friction, friction_csv_start, \
+    grid_search, levenberg_marquardt, prepare_rail
+from .run_residuals import LineGroup, find_lines, group_lines, residual_db
+from .spectra import spectral_residuals
+
+SIGNATURES = {
+    "drive_ripple": "a line locked to the sprocket rotation f_z/z at an order that is no multiple of the teeth "
+                    "(a gear stage turning at that ratio), seen at several speeds",
+    "pitch_pattern": "a line locked to the meshing frequency at a fraction k/c (c = 2…8 links per mold pattern), "
+                     "seen at several speeds",
+    "meshing_impact": "the integer meshing harmonics 2·f_z, 3·f_z, … above the model, more so at higher speed",
+    "stribeck": "the slow runs (≤ 0.08 m/s) of a steady-sliding rail vibrate broadband above the model (stick–slip "
+                "from a falling friction at low speed)",
+    "maxwell2": "hysteresis residual that depends on rate and drifts from cycle to cycle (seen by the material phase)",
+    "stiffening": "hysteresis residual growing with force level, same sign at all rates (material phase)",
+}
+"""The residual signature that points to each catalog effect."""
+
+LOW_SPEED_M_S = 0.08
+"""Runs at or below this speed are the stribeck signature's evidence."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """An effect the residual points to, with what is read off the residual.
+
+    Attributes:
+        name: catalog effect; unknowns: its fitted parameters; held: its parameters read off the lines.
+        starts: (S, len(unknowns)) starting values; evidence: why; score: rank (larger first).
+        slow_runs: fit it on the slow runs (stribeck), whose records are stick–slip:
+            derivative-free on band statistics (:func:`fitting.friction.grid_search`),
+            from the first start over ±``span``.
+        span: the grid search's full width per unknown.
+    """
+
+    name: str
+    unknowns: tuple[str, ...]
+    held: dict
+    starts: np.ndarray
+    evidence: str
+    score: float
+    slow_runs: bool = False
+    span: tuple[float, ...] = ()
+
+
+@dataclasses.dataclass
+class CloseLoopConfig:
+    """Settings of :func:`close_loop` (defaults: rig-example's scale on a CPU)."""
+
+    segment_links: int = 4
+    run_in_s: float = 20.0
+    band: tuple[float, float] = (0.5, 100.0)
+    fit_friction: bool = True
+    friction_starts: int = 5
+    friction_iterations: int = 5
+    effect_iterations: int = 4
+    candidates_per_round: int = 2
+    max_effects: int = 4
+    line_strength_db: float = 10.0
+    min_bic_gain: float = 10.0
+    min_error_drop: float = 0.05
+    fit_speed_from_m_s: float = 0.15
+
+
+def _order_is_multiple(order: float, step: float, tolerance: float) -> bool:
+    """order ≈ k·step, k ≥ 1, within ``tolerance`` (relative to the order)."""
+    k = round(order / step)
+    return k >= 1 and abs(order - k * step) <= tolerance * order
+
+
+def candidates_from_residual(groups: list[LineGroup], runs: dict, low_speed_excess_db: dict[str, float],
+                             harmonic_excess_db: dict[str, float], min_strength_db: float,
+                             resolution_hz: float) -> list[Candidate]:
+    """Rank run-side catalog effects by the signatures (:data:`SIGNATURES`) in the residual.
+
+    ``groups``: the residual lines followed across runs; ``low_speed_excess_db``:
+    broadband excess of the slow runs; ``harmonic_excess_db``: median excess at
+    the integer meshing harmonics of each run. An order is read as a multiple
+    of k·step within max(1 %, 1.5 frequency bins).
+    """
+    out: dict[str, Candidate] = {}
+
+    def offer(c: Candidate):
+        if c.name not in out or out[c.name].score < c.score:
+            out[c.name] = c
+
+    teeth = {runs[rid].teeth for g in groups for rid in g.run_ids}
+    for g in groups:
+        if g.kind != "order" or len(g.lines) < 2 or g.strength_db < min_strength_db:
+            continue
+        score = g.strength_db * len(g.lines)
+        tol = max(0.01, 1.5 * resolution_hz / g.frequency_hz)
+        if g.family == "sprocket" and not all(_order_is_multiple(g.order, z, tol) for z in teeth):
+            offer(Candidate("drive_ripple", ("ripple_amplitude",), {"ripple_ratio": g.order},
+                            np.array([[a] for a in (0.001, 0.003, 0.01, 0.03)]), g.describe(), score))
+        elif g.family == "meshing":
+            if _order_is_multiple(g.order, 1.0, tol):
+                continue  # the integer harmonics: judged together below
+            for c in range(2, 9):
+                if _order_is_multiple(g.order, 1.0 / c, tol):
+                    offer(Candidate("pitch_pattern", ("pitch_deviation_m",), {"pitch_cavities": float(c)},
+                                    np.array([[a] for a in (1e-5, 3e-5, 1e-4, 3e-4)]), g.describe(), score))
+                    break
+    raised = {rid: e for rid, e in harmonic_excess_db.items() if e > min_strength_db / 2}
+    if len(raised) >= 2:
+        evidence = ("the integer meshing harmonics stand above the model (median over 2·f_z, 3·f_z, …): "
+                    + ", ".join(f"{r} +{e:.1f} dB" for r, e in raised.items()))
+        offer(Candidate("meshing_impact", ("impact_N_s_per_m_s",), {},
+                        np.array([[a] for a in (0.3, 1.0, 3.0, 10.0, 30.0)]), evidence, sum(raised.values()) * 3))
+    slow = {rid: e for rid, e in low_speed_excess_db.items() if e > 3.0}
+    if len(slow) >= 2:
+        evidence = "slow runs above the model, broadband: " + ", ".join(f"{r} +{e:.1f} dB" for r, e in slow.items())
+        offer(Candidate("stribeck", ("stribeck_dmu", "stribeck_v_s_m_s"), {}, np.array([[0.1, 0.05]]), evidence,
+                        sum(slow.values()) * 3, slow_runs=True, span=(0.2, 0.09)))
+    return sorted(out.values(), key=lambda c: -c.score)
+
+
+def bic(rss: float, n_bins: int, k: int) -> float:
+    """n_eff·ln(RSS/n_eff) + k·ln(n_eff), n_eff = n_bins/2 (see the module docstring)."""
+    n = max(n_bins / 2.0, 1.0)
+    return n * math.log(max(rss, 1e-300) / n) + k * math.log(n)
+
+
+class _State:
+    """The saved progress of one close-loop run (OUT/.close_loop_state.json)."""
+
+    def __init__(self, path: Path | None):
+        self.path = path
+        self.data = json.loads(path.read_text()) if path is not None and path.exists() else {}
+
+    def get(self, key):
+        return self.data.get(key)
+
+    def put(self, key, value):
+        self.data[key] = value
+        if self.path is not None:
+            write_json_atomic(self.data, self.path)
+
+
+@dataclasses.dataclass
+class _RunModel:
+    """The current run-side model: fixed friction per rail, switched-on effects and their parameters."""
+
+    material: ZenerParams
+    drive: DriveParams
+    friction: dict[str, tuple[float, float, float]]
+    effects: frozenset[str]
+    effect_params: EffectParams
+
+    def spec(self, rail: str, names: tuple[str, ...] = (), extra: frozenset[str] = frozenset(),
+             held: dict | None = None) -> ModelSpec:
+        fx = dataclasses.replace(self.effect_params, **(held or {}))
+        return ModelSpec(self.material, self.drive, self.friction[rail], self.effects | extra, fx, names)
+
+
+def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, theta: np.ndarray | None = None):
+    """Simulated PSD (B, F) and weighted RMS dB error per run (B,) of one parameter point."""
+    theta = np.zeros((1, 0)) if theta is None else np.atleast_2d(theta)
+    sim = RailSimulator(model, data, spec, theta)
+    psd = np.asarray(sim.psd(jnp.asarray(theta, jnp.float32)))[0]
+    return psd, sim.errors_db(psd)
+
+
+def _rss(data: RailRuns, psd: np.ndarray) -> tuple[float, int]:
+    r = np.asarray(spectral_residuals(jnp.asarray(psd), data.db, data.noise, data.weights))
+    return float(np.sum(r**2)), int(np.sum(data.weights > 0))
+
+
+def _lines(model_rig, data: RailRuns, psd: np.ndarray, band, strength_db: float) -> list[LineGroup]:
+    resid = residual_db(data.psd, psd, data.noise)
+    above = 10 * np.log10(np.maximum(data.psd, 1e-300) / data.noise[:, None])
+    lines = find_lines(data.frequency_Hz, resid, above, [r.run_id for r in data.runs], band,
+                       min_strength_db=strength_db)
+    return group_lines(lines, {r.run_id: r for r in data.runs}, model_rig, float(data.frequency_Hz[1]))
+
+
+def _harmonic_excess(data: RailRuns, psd: np.ndarray, pitch_m: float, band) -> dict[str, float]:
+    """Median of measured above simulated level (dB) at the integer meshing harmonics 2·f_z … of each run."""
+    f = data.frequency_Hz
+    resid = residual_db(data.psd, psd, data.noise)
+    out = {}
+    for i, r in enumerate(data.runs):
+        fz = r.speed_m_s / pitch_m
+        ks = np.arange(2, int(band[1] / fz) + 1)
+        bins = [int(np.argmin(np.abs(f - k * fz))) for k in ks if k * fz >= band[0]]
+        if len(bins) >= 3:
+            out[r.run_id] = float(np.median(resid[i, bins]))
+    return out
+
+
+def _low_speed_excess(data: RailRuns, psd: np.ndarray) -> dict[str, float]:
+    """Broadband (0.5–30 Hz) mean level of measured above simulated, dB, of the slow runs."""
+    f = data.frequency_Hz
+    band = (f >= 0.5) & (f <= 30.0)
+    resid = residual_db(data.psd, psd, data.noise)
+    return {r.run_id: float(np.mean(resid[i, band])) for i, r in enumerate(data.runs)
+            if r.speed_m_s <= LOW_SPEED_M_S}
+
+
+def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: CloseLoopConfig | None = None, *,
+               state_dir: Path | None = None, progress: bool = True, log=print) -> dict:
+    """Fit, diagnose, extend and refit; returns the report (``report.json``'s content plus figure data).
+
+    Args:
+        dataset: the measured data (hysteresis.csv and/or runs).
+        model: the (reduced) chain model of the dataset's rig, for the runs.
+        pset: material and drive to use where the dataset has no hysteresis tests, and friction where
+            it has no friction.csv.
+        state_dir: where the progress is saved (an interrupted run resumes from it).
+    """
+    cfg = config or CloseLoopConfig()
+    state = _State(None if state_dir is None else state_dir / ".close_loop_state.json")
+    timings = dict(state.get("timings") or {})
+    report: dict = {"dataset": dataset.rig.name, "baseline": {"hysteresis_rmse_N": None, "spectral_error_db": None},
+                    "effects": [], "rejected": [], "unexplained": [],
+                    "final": {"hysteresis_rmse_N": None, "spectral_error_db": None}, "fitted": {}}
+
+    # 1. material
+    t0 = time.perf_counter()
+    material, effect_params, effects = pset.material, EffectParams(), frozenset()
+    if (dataset.path / "hysteresis.csv").exists():
+        mat = state.get("material")
+        if mat is None:
+            log("phase 1: material — hysteresis fit and residual analysis")
+            from .hysteresis_data import load_hysteresis
+            from .material_effects import diagnose_material
+
+            diag = diagnose_material(load_hysteresis(dataset.path), progress=progress,
+                                     state_file=None if state_dir is None else state_dir / ".material_state.json")
+            mat = _material_json(diag)
+            if state_dir is not None:  # the figures need the diagnosis, which the saved state does not keep
+                for which in ("before", "after"):
+                    save_figure_atomic(diag.analysis_figure(which), state_dir / f"material_residuals_{which}.png")
+            state.put("material", mat)
+            timings["material_s"] = time.perf_counter() - t0
+        material = ZenerParams(**mat["material_SI"])
+        effects = frozenset(mat["enabled"])
+        effect_params = EffectParams(**mat["effect_params_SI"])
+        report["baseline"]["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
+        report["final"]["hysteresis_rmse_N"] = mat["final_rmse_N"]
+        _record_decisions(report, mat["decisions"])
+    report["fitted"]["material"] = {k: float(v) for k, v in material.to_paper_units().items()}
+    report["fitted"]["effects"] = sorted(effects)
+    report["fitted"]["effect_params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields(effects)}
+    if not dataset.runs:
+        report["timings_s"] = timings
+        return report
+
+    # 2. friction
+    t0 = time.perf_counter()
+    rails = sorted({r.rail for r in dataset.runs})
+    fric = state.get("friction")
+    if fric is None:
+        if cfg.fit_friction:
+            log("phase 2: friction — μ0, G, H of each rail from the runs' spectra")
+            fit = fit_friction(dataset, material, pset.drive, model, run_in_s=cfg.run_in_s, band=cfg.band,
+                               starts=cfg.friction_starts, iterations=cfg.friction_iterations,
+                               fit_speed_from_m_s=cfg.fit_speed_from_m_s, effects=effects,
+                               effect_params=effect_params, state_dir=state_dir, progress=progress)
+            fric = {rail: [fit.rails[rail][k] for k in FRICTION_NAMES] for rail in rails}
+        else:
+            fric = {rail: [float(x) for x in friction_csv_start(dataset, rail)] for rail in rails}
+        state.put("friction", fric)
+        timings["friction_s"] = time.perf_counter() - t0
+    current = _RunModel(material, pset.drive, {r: tuple(v) for r, v in fric.items()}, effects, effect_params)
+    steady = [r for r in rails if current.friction[r][1] >= 0]
+    data = {rail: prepare_rail(dataset, rail, cfg.run_in_s, cfg.band) for rail in rails}
+
+    # 3. baseline residual
+    def evaluate(m: _RunModel):
+        out = {}
+        for rail in rails:
+            out[rail] = _psd_and_errors(model, data[rail], m.spec(rail))
+        return out
+
+    t0 = time.perf_counter()
+    base_eval = evaluate(current)
+    errors_before = np.concatenate([base_eval[r][1] for r in rails])
+    report["baseline"]["spectral_error_db"] = float(np.sqrt(np.mean(errors_before**2)))
+    report["per_run_before_db"] = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, base_eval[r][1])}
+    report["residual_before"] = {r: base_eval[r][0] for r in rails}
+    timings["baseline_s"] = timings.get("baseline_s", 0.0) + time.perf_counter() - t0
+
+    # 4. candidates, one effect after another
+    decisions = state.get("decisions") or []
+    for d in decisions:  # replay what a previous run decided
+        if d["accepted"]:
+            current = dataclasses.replace(current, effects=current.effects | {d["name"]},
+                                          effect_params=dataclasses.replace(current.effect_params, **d["params_SI"]))
+    evals = evaluate(current) if decisions else base_eval
+    tried = {d["name"] for d in decisions}
+    t0 = time.perf_counter()
+    while sum(d["accepted"] for d in decisions) < cfg.max_effects:
+        groups, slow, harmonics = [], {}, {}
+        for rail in steady:
+            groups += _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db)
+            slow |= _low_speed_excess(data[rail], evals[rail][0])
+            harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
+        runs = {r.run_id: r for r in dataset.runs}
+        resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
+        cands = [c for c in candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db, resolution)
+                 if c.name not in tried and c.name in CATALOG]
+        if not cands:
+            break
+        round_best = None
+        for cand in cands[:cfg.candidates_per_round]:
+            tried.add(cand.name)
+            log(f"phase 4: candidate {cand.name} — {cand.evidence}")
+            d = _try_candidate(model, data, steady, current, cand, cfg, state_dir, progress)
+            decisions.append(d)
+            state.put("decisions", decisions)
+            if d["accepted"] and (round_best is None or d["criterion_gain"] > round_best["criterion_gain"]):
+                round_best = d
+        # keep only the best accepted effect of this round; the others are tried again from the extended model
+        for d in decisions[-min(len(cands), cfg.candidates_per_round):]:
+            if d["accepted"] and d is not round_best:
+                d["accepted"] = False
+                d["evidence"] += " (deferred: a stronger effect was added in the same round; re-examined after it)"
+                tried.discard(d["name"])
+        state.put("decisions", decisions)
+        if round_best is None:
+            break
+        current = dataclasses.replace(current, effects=current.effects | {round_best["name"]},
+                                      effect_params=dataclasses.replace(current.effect_params,
+                                                                        **round_best["params_SI"]))
+        evals = evaluate(current)
+    timings["effects_s"] = timings.get("effects_s", 0.0) + time.perf_counter() - t0
+    state.put("timings", timings)
+
+    # 5. final errors and what stays unexplained
+    seen = {}
+    _record_decisions(report, decisions)
+    errors_after = np.concatenate([evals[r][1] for r in rails])
+    report["final"]["spectral_error_db"] = float(np.sqrt(np.mean(errors_after**2)))
+    report["per_run_after_db"] = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, evals[r][1])}
+    report["residual_after"] = {r: evals[r][0] for r in rails}
+    for rail in steady:
+        for g in _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db):
+            if g.kind != "single" and g.strength_db >= cfg.line_strength_db:
+                key = (g.kind, g.family, round(g.order or g.frequency_hz, 2))
+                seen.setdefault(key, g)
+    report["unexplained"] = [g.to_json() for g in sorted(seen.values(), key=lambda g: -g.strength_db * len(g.lines))]
+    report["fitted"]["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
+    report["fitted"]["effects"] = sorted(current.effects)
+    report["fitted"]["effect_params"] = {k: float(getattr(current.effect_params, k))
+                                         for k in _effect_fields(current.effects)}
+    report["data"] = data
+    report["timings_s"] = timings
+    return report
+
+
+def _record_decisions(report: dict, decisions: list[dict]) -> None:
+    """Add each effect's last decision to the report's ``effects`` (added) or ``rejected``."""
+    last = {d["name"]: d for d in decisions}
+    for d in last.values():
+        (report["effects"] if d["accepted"] else report["rejected"]).append(
+            {k: d[k] for k in ("name", "params", "evidence", "criterion_gain")})
+
+
+def _material_json(diag) -> dict:
+    """What the close loop keeps of a :class:`fitting.material_effects.MaterialDiagnosis` (JSON-able)."""
+    floats = lambda obj: {f.name: float(getattr(obj, f.name)) for f in dataclasses.fields(obj)}  # noqa: E731
+    keep = ("name", "params", "evidence", "criterion_gain", "accepted")
+    return {"material_SI": floats(diag.params), "enabled": list(diag.effects),
+            "effect_params_SI": floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
+            "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
+            "decisions": [{k: d[k] for k in keep} for d in diag.decisions]}
+
+
+def _effect_fields(effects) -> list[str]:
+    from jaxchain.effects import EFFECT_FIELDS
+
+    return [f for e in sorted(effects) for f in EFFECT_FIELDS[e]]
+
+
+def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg: CloseLoopConfig, state_dir,
+                   progress) -> dict:
+    """Fit one candidate on the steady-sliding rails' runs; the decision record."""
+    rss0 = rss1 = 0.0
+    n_bins = 0
+    err0, err1 = [], []
+    fitted = {}
+    for rail in steady:
+        d = data[rail]
+        keep = np.array([(r.speed_m_s <= cfg.fit_speed_from_m_s) if cand.slow_runs else
+                         (r.speed_m_s >= cfg.fit_speed_from_m_s) for r in d.runs])
+        d = d.subset(keep) if keep.sum() >= 2 else d
+        spec = current.spec(rail, cand.unknowns, frozenset({cand.name}), cand.held)
+        base_psd, base_err = _psd_and_errors(model, d, current.spec(rail))
+        r0, n = _rss(d, base_psd)
+        sim = RailSimulator(model, d, spec, np.concatenate([cand.starts * 3.0, cand.starts / 3.0]))
+        label = f"fit {cand.name} on rail {rail}"
+        if cand.slow_runs:
+            theta, _, _ = grid_search(sim, cand.starts[0], span=np.asarray(cand.span), points=7, rounds=3,
+                                      progress=progress, label=label)
+        else:
+            state_file = None if state_dir is None else state_dir / f".effect_{cand.name}_{rail}_state.json"
+            theta = levenberg_marquardt(sim, cand.starts, iterations=cfg.effect_iterations,
+                                        state_file=state_file, progress=progress, label=label).theta
+        psd = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+        r1, _ = _rss(d, psd)
+        rss0, rss1, n_bins = rss0 + r0, rss1 + r1, n_bins + n
+        err0 += list(base_err)
+        err1 += list(sim.errors_db(psd))
+        fitted[rail] = theta
+    # one parameter set for all rails: the rail with most runs decides (effects are of the drive and chain)
+    rail = max(fitted, key=lambda r: len(data[r].runs))
+    values = dict(zip(cand.unknowns, (float(x) for x in fitted[rail]))) | cand.held
+    gain = bic(rss0, n_bins, 0) - bic(rss1, n_bins, len(cand.unknowns))
+    e0, e1 = float(np.sqrt(np.mean(np.square(err0)))), float(np.sqrt(np.mean(np.square(err1))))
+    accepted = gain > cfg.min_bic_gain and e1 < (1.0 - cfg.min_error_drop) * e0
+    verdict = "added" if accepted else "not added"
+    evidence = (f"{cand.evidence}; fitted: spectral error of the fitted runs {e0:.2f} → {e1:.2f} dB, "
+                f"BIC gain {gain:.1f} (threshold {cfg.min_bic_gain:g}, and ≥ {100 * cfg.min_error_drop:g} % "
+                f"lower error) — {verdict}")
+    return {"name": cand.name, "params": _with_units(values), "params_SI": values, "evidence": evidence,
+            "criterion_gain": float(gain), "accepted": bool(accepted), "error_before_db": e0, "error_after_db": e1}
+
+
+def _with_units(values: dict) -> dict:
+    """Report names: the EffectParams field names already carry their unit."""
+    return {k: float(v) for k, v in values.items()}

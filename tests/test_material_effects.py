@@ -1,0 +1,161 @@
+"""Material effects in the tensile model and their diagnosis from hysteresis tests (issue 6, material half).
+
+Synthetic tests from the virtual testing machine with an effect switched on
+that the diagnosis is not told about; force noise 1 N and displacement noise
+2 µm as in the example data; three tests of three cycles each, so that the
+file stays short.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fitting import virtual_tensile_test
+from fitting.hysteresis_data import HysteresisData
+from fitting.material_effects import diagnose_material
+from fitting.tensile import element_strain, force_history, sample_force
+from jaxchain.effects import MATERIAL_EFFECTS
+from jaxchain.material import zener_step
+from jaxchain.params import EffectParams, ZenerParams
+
+TRUTH = ZenerParams.from_paper_units(1200.0, 2500.0, 1000.0, 3.0, 1.5)
+LAYOUT = ((0.05e-3, 500.0, 0.05), (0.5e-3, 1000.0, 0.005), (5e-3, 500.0, 5e-4))  # rate m/s, f_max N, interval s
+MAXWELL2 = EffectParams(maxwell2_k_N_per_m=800e3, maxwell2_d_Ns_per_m=40000e3)  # 800 N/mm, 40000 N·s/mm: τ3 = 50 s
+STIFFENING = EffectParams(stiffening_p6_N_per_m2=1.0e9)  # 1000 N/mm²: k1 +40 % at 1000 N
+NOISE_N = 1.0
+
+
+def _dataset(effects=(), effect_params=None) -> HysteresisData:
+    tests = tuple(
+        virtual_tensile_test(TRUTH, 3, rate, 20.0, f_max, dt, cycles=3, force_noise_N=NOISE_N,
+                             displacement_noise_m=2e-6, seed=k, effects=effects, effect_params=effect_params)
+        for k, (rate, f_max, dt) in enumerate(LAYOUT)
+    )
+    return HysteresisData(tests, 3)
+
+
+def _old_force_history(mat, dt_s, strain_m):
+    """The tensile model as it was before effects existed (force_step's step doubling, scanned)."""
+
+    def step(carry, x):
+        force, old = carry
+        dt, new = x
+        full = zener_step(force, old, new, dt, mat)
+        mid = 0.5 * (old + new)
+        half = zener_step(zener_step(force, old, mid, 0.5 * dt, mat), mid, new, 0.5 * dt, mat)
+        force = 2.0 * half - full
+        return (force, new), force
+
+    force0 = jnp.zeros(strain_m.shape[:-1], strain_m.dtype)
+    _, forces = jax.lax.scan(step, (force0, strain_m[..., 0]), (jnp.moveaxis(dt_s, -1, 0),
+                                                                 jnp.moveaxis(strain_m[..., 1:], -1, 0)))
+    return jnp.concatenate([force0[..., None], jnp.moveaxis(forces, 0, -1)], axis=-1)
+
+
+# ------------------------------------------------------------------ the tensile model with effects
+
+
+def test_effects_off_equals_the_base_model_exactly():
+    time = np.linspace(0.0, 0.6, 61)
+    disp = np.stack([4e-3 * np.minimum(time, 0.4 - time), 1e-3 * np.minimum(time, 0.5 - time)])
+    with jax.enable_x64(True):
+        mat = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), TRUTH)
+        dt, strain = jnp.diff(jnp.asarray(time)), element_strain(jnp.asarray(disp), 3)
+        old = np.asarray(_old_force_history(mat, dt, strain))
+        np.testing.assert_array_equal(np.asarray(force_history(mat, dt, strain)), old)
+    np.testing.assert_array_equal(sample_force(TRUTH, time, disp, 3), old)
+    # both effects on with parameters that do nothing (k3 = 0, p6 = 0): still the same numbers
+    np.testing.assert_array_equal(sample_force(TRUTH, time, disp, 3, {"maxwell2", "stiffening"}, EffectParams()), old)
+    # the virtual machine: no effects and a zero-stiffness second arm give the same record
+    plain = virtual_tensile_test(TRUTH, 3, 0.5e-3, 20.0, 300.0, 2e-3, cycles=2, force_noise_N=1.0, seed=3)
+    zero = virtual_tensile_test(TRUTH, 3, 0.5e-3, 20.0, 300.0, 2e-3, cycles=2, force_noise_N=1.0, seed=3,
+                                effects=("maxwell2",), effect_params=EffectParams(maxwell2_k_N_per_m=0.0))
+    np.testing.assert_array_equal(plain.force_N, zero.force_N)
+    np.testing.assert_array_equal(plain.displacement_m, zero.displacement_m)
+    with pytest.raises(ValueError, match="material effects"):
+        sample_force(TRUTH, time, disp, 3, {"stribeck"})
+
+
+def test_second_arm_matches_the_closed_form_of_a_ramp():
+    # p4 = p5 = 0: the Zener part is the standard linear solid, k1·q + k2·r·τ(1 − e^{−t/τ});
+    # the second arm under a strain ramp at rate r: d3·r·(1 − e^{−k3·t/d3}).  Samples of a third of τ.
+    k1, k2, d2, k3, d3, links, v = 1.2e6, 2.5e6, 1.0e6, 0.8e6, 2.0e6, 3, 2e-4
+    time = np.linspace(0.0, 2.5, 21)
+    r = v / links
+    tau, tau3 = d2 / k2, d3 / k3
+    expected = k1 * r * time + k2 * r * tau * (1 - np.exp(-time / tau)) + d3 * r * (1 - np.exp(-time / tau3))
+    force = sample_force(ZenerParams(k1, k2, d2, 0.0, 0.0), time, v * time, links, {"maxwell2"},
+                         EffectParams(maxwell2_k_N_per_m=k3, maxwell2_d_Ns_per_m=d3))
+    np.testing.assert_allclose(force, expected, rtol=1e-10, atol=1e-9)
+
+
+def test_extended_law_converges_at_second_order():
+    time = np.linspace(0.0, 0.3, 31)
+    disp = 4e-3 * np.minimum(time, 0.4 - time)
+    effects, fx = {"maxwell2", "stiffening"}, EffectParams(800e3, 2e5, 1.0e9)
+
+    def run(t):
+        return sample_force(TRUTH, t, np.interp(t, time, disp), 3, effects, fx)
+
+    reference = run(np.linspace(0.0, 0.3, 30 * 64 + 1))[::64]
+    errors = [np.abs(run(np.linspace(0.0, 0.3, 30 * k + 1))[::k] - reference).max() for k in (1, 2, 4)]
+    assert errors[0] / errors[1] > 3.5 and errors[1] / errors[2] > 3.5, errors
+
+
+# ------------------------------------------------------------------ the diagnosis
+
+
+def _within(value, truth, tol=0.25):
+    return abs(value - truth) <= tol * abs(truth)
+
+
+def test_diagnosis_finds_a_slow_second_arm_and_resumes(tmp_path):
+    data = _dataset(("maxwell2",), MAXWELL2)
+    state = tmp_path / "state.json"
+    diag = diagnose_material(data, progress=False, state_file=state, base_starts=4)
+    assert diag.effects == ("maxwell2",), diag.summary()
+    found = diag.effect_params
+    assert _within(found.maxwell2_k_N_per_m, MAXWELL2.maxwell2_k_N_per_m), diag.summary()
+    assert _within(found.maxwell2_d_Ns_per_m, MAXWELL2.maxwell2_d_Ns_per_m), diag.summary()
+    assert diag.baseline_rmse_N > 5 * diag.noise_N  # the effect is far above the noise …
+    assert diag.final_rmse_N <= 1.2 * diag.noise_N, diag.summary()  # … and explained
+    assert 0.9 < diag.noise_N < 1.1
+    accepted = [d for d in diag.decisions if d["accepted"]]
+    assert [d["name"] for d in accepted] == ["maxwell2"] and accepted[0]["criterion_gain"] > 10
+    assert set(accepted[0]["params"]) == {"k_N_per_m", "d_Ns_per_m", "tau_s"}
+    assert diag.decisions[0]["name"] == "maxwell2"  # ranked first (template gain) and fitted first
+    assert diag.before.ranking()[0][0] == "maxwell2" and diag.before.statistics["drift_share"] > 0.3
+    assert not diag.before.is_noise and diag.after.is_noise
+    json.dumps(diag.to_json_dict())
+    # the state file holds the base fit and every candidate fit; a rerun computes none of them again
+    saved = json.loads(state.read_text())
+    keys = {"+".join(e for e in MATERIAL_EFFECTS if e in {d["name"], *d["on_top_of"]}) for d in diag.decisions}
+    assert set(saved["fits"]) == keys | {"base"} and saved["base"] is not None
+    again = diagnose_material(data, progress=False, state_file=state)
+    assert set(again.resumed) == {"base_fit"} | set(saved["fits"])
+    assert again.effects == diag.effects and again.final_rmse_N == pytest.approx(diag.final_rmse_N, rel=1e-12)
+    assert diag.figure() is not None and diag.analysis_figure("after") is not None
+    with pytest.raises(ValueError, match="other data"):
+        diagnose_material(HysteresisData(data.tests[:2], 3), progress=False, state_file=state)
+
+
+def test_diagnosis_finds_stiffening():
+    diag = diagnose_material(_dataset(("stiffening",), STIFFENING), progress=False, base_starts=4)
+    assert diag.effects == ("stiffening",), diag.summary()
+    assert diag.decisions[0]["name"] == "stiffening"
+    assert _within(diag.effect_params.stiffening_p6_N_per_m2, STIFFENING.stiffening_p6_N_per_m2), diag.summary()
+    assert diag.final_rmse_N <= 1.2 * diag.noise_N, diag.summary()
+    assert diag.baseline_rmse_N > 1.5 * diag.noise_N
+
+
+def test_control_without_an_effect_adds_nothing():
+    diag = diagnose_material(_dataset(), progress=False, base_starts=4)
+    assert diag.effects == (), diag.summary()
+    assert diag.decisions and not any(d["accepted"] for d in diag.decisions)
+    assert all(d["criterion_gain"] < 10 or d["rmse_drop"] < 0.02 for d in diag.decisions)
+    assert diag.before.is_noise and diag.final_rmse_N == diag.baseline_rmse_N
