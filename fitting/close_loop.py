@@ -282,6 +282,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                     save_figure_atomic(diag.analysis_figure(which), state_dir / f"material_residuals_{which}.png")
             state.put("material", mat)
             timings["material_s"] = time.perf_counter() - t0
+            state.put("timings", timings)
         material = ZenerParams(**mat["material_SI"])
         effects = frozenset(mat["enabled"])
         effect_params = EffectParams(**mat["effect_params_SI"])
@@ -311,6 +312,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             fric = {rail: [float(x) for x in friction_csv_start(dataset, rail)] for rail in rails}
         state.put("friction", fric)
         timings["friction_s"] = time.perf_counter() - t0
+        state.put("timings", timings)
     current = _RunModel(material, pset.drive, {r: tuple(v) for r, v in fric.items()}, effects, effect_params)
     steady = [r for r in rails if current.friction[r][1] >= 0]
     data = {rail: prepare_rail(dataset, rail, cfg.run_in_s, cfg.band) for rail in rails}
@@ -330,48 +332,51 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     report["residual_before"] = {r: base_eval[r][0] for r in rails}
     timings["baseline_s"] = timings.get("baseline_s", 0.0) + time.perf_counter() - t0
 
-    # 4. candidates, one effect after another
+    # 4. candidates, one effect after another; a round's candidates are saved before they are fitted,
+    # so an interrupted round resumes with the same candidates and skips the ones already decided
     decisions = state.get("decisions") or []
-    for d in decisions:  # replay what a previous run decided
+    rnd = state.get("round")
+    for d in decisions[:rnd["first"] if rnd else len(decisions)]:  # replay what finished rounds decided
         if d["accepted"]:
-            current = dataclasses.replace(current, effects=current.effects | {d["name"]},
-                                          effect_params=dataclasses.replace(current.effect_params, **d["params_SI"]))
+            current = _extended(current, d)
     evals = evaluate(current) if decisions else base_eval
-    tried = {d["name"] for d in decisions}
     t0 = time.perf_counter()
     while sum(d["accepted"] for d in decisions) < cfg.max_effects:
-        groups, slow, harmonics = [], {}, {}
-        for rail in steady:
-            groups += _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db)
-            slow |= _low_speed_excess(data[rail], evals[rail][0])
-            harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
-        runs = {r.run_id: r for r in dataset.runs}
-        resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
-        cands = [c for c in candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db, resolution)
-                 if c.name not in tried and c.name in CATALOG]
-        if not cands:
-            break
-        round_best = None
-        for cand in cands[:cfg.candidates_per_round]:
-            tried.add(cand.name)
+        if rnd is None:
+            tried = {d["name"] for d in decisions if not d.get("deferred")}
+            groups, slow, harmonics = [], {}, {}
+            for rail in steady:
+                groups += _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db)
+                slow |= _low_speed_excess(data[rail], evals[rail][0])
+                harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
+            runs = {r.run_id: r for r in dataset.runs}
+            resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
+            cands = [c for c in candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db,
+                                                         resolution) if c.name not in tried and c.name in CATALOG]
+            if not cands:
+                break
+            rnd = {"first": len(decisions), "candidates": [_candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
+            state.put("round", rnd)
+        for cand in map(_candidate_from_json, rnd["candidates"]):
+            if any(d["name"] == cand.name for d in decisions[rnd["first"]:]):
+                continue  # decided before an interruption
             log(f"phase 4: candidate {cand.name} — {cand.evidence}")
-            d = _try_candidate(model, data, steady, current, cand, cfg, state_dir, progress)
-            decisions.append(d)
+            decisions.append(_try_candidate(model, data, steady, current, cand, cfg, state_dir, progress))
             state.put("decisions", decisions)
-            if d["accepted"] and (round_best is None or d["criterion_gain"] > round_best["criterion_gain"]):
-                round_best = d
         # keep only the best accepted effect of this round; the others are tried again from the extended model
-        for d in decisions[-min(len(cands), cfg.candidates_per_round):]:
-            if d["accepted"] and d is not round_best:
-                d["accepted"] = False
+        this_round = decisions[rnd["first"]:]
+        accepted = [d for d in this_round if d["accepted"]]
+        best = max(accepted, key=lambda d: d["criterion_gain"]) if accepted else None
+        for d in accepted:
+            if d is not best:
+                d["accepted"], d["deferred"] = False, True
                 d["evidence"] += " (deferred: a stronger effect was added in the same round; re-examined after it)"
-                tried.discard(d["name"])
+        rnd = None
+        state.data.pop("round", None)
         state.put("decisions", decisions)
-        if round_best is None:
+        if best is None:
             break
-        current = dataclasses.replace(current, effects=current.effects | {round_best["name"]},
-                                      effect_params=dataclasses.replace(current.effect_params,
-                                                                        **round_best["params_SI"]))
+        current = _extended(current, best)
         evals = evaluate(current)
     timings["effects_s"] = timings.get("effects_s", 0.0) + time.perf_counter() - t0
     state.put("timings", timings)
@@ -398,6 +403,21 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     return report
 
 
+def _extended(m: _RunModel, decision: dict) -> _RunModel:
+    """The run model with a decided effect switched on at its fitted parameters."""
+    return dataclasses.replace(m, effects=m.effects | {decision["name"]},
+                               effect_params=dataclasses.replace(m.effect_params, **decision["params_SI"]))
+
+
+def _candidate_json(c: Candidate) -> dict:
+    return dataclasses.asdict(c) | {"starts": np.asarray(c.starts).tolist(), "span": list(c.span)}
+
+
+def _candidate_from_json(doc: dict) -> Candidate:
+    return Candidate(**(doc | {"unknowns": tuple(doc["unknowns"]), "starts": np.asarray(doc["starts"], float),
+                               "span": tuple(doc["span"])}))
+
+
 def _record_decisions(report: dict, decisions: list[dict]) -> None:
     """Add each effect's last decision to the report's ``effects`` (added) or ``rejected``."""
     last = {d["name"]: d for d in decisions}
@@ -413,7 +433,19 @@ def _material_json(diag) -> dict:
     return {"material_SI": floats(diag.params), "enabled": list(diag.effects),
             "effect_params_SI": floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
             "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
-            "decisions": [{k: d[k] for k in keep} for d in diag.decisions]}
+            "decisions": [{k: d[k] for k in keep} | {"params": _prefixed(d["name"], d["params"])}
+                          for d in diag.decisions]}
+
+
+def _prefixed(effect: str, params: dict) -> dict:
+    """The material phase's parameter names as EffectParams fields: k_N_per_m → maxwell2_k_N_per_m."""
+    flat = {}
+    for k, v in params.items():
+        if isinstance(v, dict):  # {effect: {name: value}}
+            flat |= _prefixed(k, v)
+        else:
+            flat[k if k.startswith(effect) else f"{effect}_{k}"] = float(v)
+    return flat
 
 
 def _effect_fields(effects) -> list[str]:

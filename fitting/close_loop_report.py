@@ -21,18 +21,18 @@ def report_json(report: dict) -> dict:
 
 
 def residual_figure(report: dict):
-    """Measured − simulated level (dB) of every run of the steady-sliding rails, before and after."""
-    import matplotlib
+    """Measured − simulated level (dB) of every run of the steady-sliding rails, before and after.
 
-    matplotlib.use("Agg")
+    Returned, not shown (pyplot's current backend decides where it would show).
+    """
     import matplotlib.pyplot as plt
 
     data = report["data"]
     rows = [(rail, i) for rail in sorted(data) if rail in report["residual_before"] for i in range(len(data[rail].runs))]
     cols = 3
     nrows = -(-len(rows) // cols)
-    fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 2.4 * nrows), squeeze=False, constrained_layout=True,
-                             sharey=True)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 2.4 * nrows), squeeze=False, sharey=True,
+                             layout="constrained")
     for ax, (rail, i) in zip(axes.ravel(), rows):
         d = data[rail]
         for key, label, lw in (("residual_before", "base model", 0.6), ("residual_after", "with effects", 0.6)):

@@ -456,9 +456,6 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
 
 def friction_figures(fit: FrictionFit, dataset: Dataset):
     """(spectra figure: measured vs simulated per run, μ(v) figure: fitted vs friction.csv)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     ids = list(fit.spectra)
@@ -487,9 +484,6 @@ def friction_figures(fit: FrictionFit, dataset: Dataset):
 
 def loss_landscape_figure(fit: FrictionFit):
     """The spectral loss over the start grid (μ0, G) of each gradient-fitted rail, with start and fit marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, max(1, len(fit.landscape)), figsize=(5 * max(1, len(fit.landscape)), 4),

@@ -1,4 +1,4 @@
-"""Datasets in the measured format (DATA.md) made by the project's own simulator.
+"""Datasets in the measured format (DATA.md) made by the project's own simulator and testing machine.
 
 A virtual rig writes dataset.toml, runs.csv, runs/<run_id>.csv (logger-filtered
 acceleration plus white sensor noise) and friction.csv (the characteristic
@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from jaxchain.io import write_csv_atomic
+from jaxchain.io import write_csv_atomic, write_text_atomic
 from jaxchain.model import GRAVITY_M_S2, build_model
-from jaxchain.params import EffectParams, FrictionParams, ParameterSet
+from jaxchain.params import EffectParams, FrictionParams, ParameterSet, ZenerParams
 from jaxchain.rig import DEFAULT_RIG_PATH, Rig, Run, load_rig
 from jaxchain.simulate import run_model
+
+from .tensile import virtual_tensile_test
 
 
 def run_id(speed_m_s: float, load_kg: float, rail: str, teeth: int) -> str:
@@ -65,4 +67,37 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
                 mu = float(shown.mu0) + float(shown.G_s_per_m) * v + float(shown.H_m_per_N) * w
                 rows.append({"rail": rail, "load_kg": load, "speed_m_s": v, "mu": mu + rng.normal(scale=friction_noise)})
     write_csv_atomic(pd.DataFrame(rows), out / "friction.csv")
+    return out
+
+
+def write_virtual_hysteresis(out: str | Path, material: ZenerParams, tests: list[tuple[float, float, float, float]], *,
+                             sample_links: int = 3, cycles: int = 3, force_noise_N: float = 1.0,
+                             displacement_noise_m: float = 2e-6, seed: int = 0, rig_toml: Path = DEFAULT_RIG_PATH,
+                             effects: frozenset[str] = frozenset(),
+                             effect_params: EffectParams = EffectParams()) -> Path:
+    """Cyclic tensile tests on the virtual testing machine, written as a dataset's hysteresis.csv.
+
+    Args:
+        tests: (rate m/s, f_min N, f_max N, sample interval s) of each test.
+        effects, effect_params: material effects in force (``maxwell2``, ``stiffening``); undeclared.
+
+    Returns:
+        the dataset folder (dataset.toml with ``[sample] links`` and hysteresis.csv; no runs).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = Path(rig_toml).read_text(encoding="utf-8")
+    if "[sample]" not in text:
+        text += f"\n[sample]\nlinks = {sample_links}\n"
+    write_text_atomic(text, out / "dataset.toml")
+    rows = []
+    for k, (rate, f_min, f_max, dt) in enumerate(tests):
+        test_id = f"r{rate * 1e3:g}_f{f_max:g}"
+        t = virtual_tensile_test(material, sample_links, rate, f_min, f_max, dt, cycles=cycles,
+                                 force_noise_N=force_noise_N, displacement_noise_m=displacement_noise_m,
+                                 seed=seed + k, test_id=test_id, effects=effects, effect_params=effect_params)
+        rows.append(pd.DataFrame({"test_id": test_id, "rate_mm_s": rate * 1e3, "f_min_N": f_min, "f_max_N": f_max,
+                                  "time_s": t.time_s, "displacement_mm": t.displacement_m * 1e3,
+                                  "force_N": t.force_N}))
+    write_csv_atomic(pd.concat(rows, ignore_index=True), out / "hysteresis.csv")
     return out

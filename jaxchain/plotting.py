@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import matplotlib
+import matplotlib.pyplot as plt
+import pandas as pd
 
-matplotlib.use("Agg")  # headless: figures are written to files or shown by notebooks
-import matplotlib.pyplot as plt  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from .spectra import acceleration_psd  # noqa: E402
+from .spectra import acceleration_psd
 
 
 def plot_record(record: pd.DataFrame, *, measured: pd.DataFrame | None = None, sample_rate_hz: float,

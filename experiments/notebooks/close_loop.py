@@ -36,7 +36,7 @@ import os
 import tempfile
 from pathlib import Path
 
-import matplotlib.pyplot as plt
+import matplotlib.pyplot as plt  # in Jupyter this selects the inline backend, which shows figures
 import pandas as pd
 
 from fitting.close_loop import CloseLoopConfig, close_loop
@@ -47,6 +47,7 @@ from jaxchain.params import EffectParams
 from jaxchain.rig import Run
 
 QUICK = os.environ.get("JAXCHAIN_NOTEBOOK_QUICK", "0") not in ("", "0")
+plt.rcParams["figure.dpi"] = 70  # keeps the saved notebook small
 SHARED = Path("../../../shared/data/rig-example")
 
 # %% [markdown]
