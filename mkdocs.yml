@@ -66,6 +66,7 @@ nav:
       - Friction identification: friction.md
       - Closing the loop: close-loop.md
       - "Closing the loop: material": close-loop-material.md
+      - "Close-loop report: rig-example": close-loop-rig-example.md
       - Experiments: experiments.md
       - Benchmarks: benchmarks.md
   - API reference: api.md
