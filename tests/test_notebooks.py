@@ -46,6 +46,7 @@ def test_notebook_runs_in_quick_mode(name, monkeypatch):
     monkeypatch.setenv("JAXCHAIN_NOTEBOOK_QUICK", "1")
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
     monkeypatch.setenv("TQDM_DISABLE", "1")
+    monkeypatch.delenv("MPLBACKEND", raising=False)  # CI's headless Agg would keep the kernel from showing figures
     nb = jupytext.read(NOTEBOOKS / name)
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                                      resources={"metadata": {"path": str(NOTEBOOKS)}})
