@@ -94,15 +94,20 @@ def _residuals(theta, reference, dt_s, strain_m, force_N, mask):
     return ((predicted - force_N) * mask).ravel()
 
 
-def _residuals_and_jacobian(theta, *problem):
-    """(r, ∂r/∂θ) by forward mode; shapes (T·n,) and (T·n, 5)."""
+def value_and_jacobian(fn, theta, *args):
+    """(fn(θ, *args), ∂fn/∂θ) in one forward-mode pass (the residuals ride along as aux)."""
 
     def both(th):
-        r = _residuals(th, *problem)
+        r = fn(th, *args)
         return r, r
 
     jac, res = jax.jacfwd(both, has_aux=True)(theta)
     return res, jac
+
+
+def _residuals_and_jacobian(theta, *problem):
+    """(r, ∂r/∂θ) by forward mode; shapes (T·n,) and (T·n, 5)."""
+    return value_and_jacobian(_residuals, theta, *problem)
 
 
 _residuals_jit = jax.jit(_residuals)

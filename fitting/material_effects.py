@@ -120,6 +120,7 @@ from .hysteresis import (
     HysteresisFit,
     HysteresisProblem,
     fit_hysteresis,
+    value_and_jacobian,
 )
 from .hysteresis_data import HysteresisData, load_hysteresis
 from .tensile import force_history, material_effects
@@ -534,12 +535,7 @@ def _residuals(theta, active, scales, dt, strain, force, mask):
 
 
 def _residuals_and_jacobian(theta, *args):
-    def both(th):
-        r = _residuals(th, *args)
-        return r, r
-
-    jac, r = jax.jacfwd(both, has_aux=True)(theta)
-    return r, jac
+    return value_and_jacobian(_residuals, theta, *args)
 
 
 _residuals_jit = jax.jit(_residuals)
