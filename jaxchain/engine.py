@@ -27,6 +27,11 @@ except ImportError:  # pragma: no cover - older jax
     from jax.experimental.shard_map import shard_map as _shard_map
 
 DEFAULT_CHUNK = 64
+LANES = 16
+"""Chunk widths are multiples of this many variants: the float32 lanes of an AVX-512 register (and two
+AVX2 registers).  A chunk narrower than a register leaves some variants to remainder (scalar or masked)
+code, which rounds differently from the vector body; with whole registers every variant takes the same
+instructions, so its result does not depend on its neighbours, its position or the batch size."""
 
 
 def variant_mesh(devices=None) -> Mesh:
@@ -36,8 +41,12 @@ def variant_mesh(devices=None) -> Mesh:
 
 
 def chunk_layout(batch: int, chunk: int, n_devices: int) -> tuple[int, int]:
-    """(chunk size, number of chunks) covering ``batch`` variants, chunks divisible by devices."""
+    """(chunk size, number of chunks) covering ``batch`` variants, chunks divisible by devices.
+
+    The chunk size is a multiple of :data:`LANES` (padding variants repeat the last one).
+    """
     chunk = max(1, min(chunk, -(-batch // n_devices)))
+    chunk = -(-chunk // LANES) * LANES
     chunks = -(-batch // chunk)
     chunks = -(-chunks // n_devices) * n_devices
     return chunk, chunks

@@ -104,20 +104,25 @@ def record_metrics(records: dict[str, np.ndarray], speed_m_s: np.ndarray, pitch_
                    run_in_s: float, segment_s: float = 8.192) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
     """Metrics and Welch PSD of records shaped (samples, B) after run-in."""
     start = min(int(round(run_in_s * fs)), records["accel_m_s2"].shape[0] // 2)
-    a = records["accel_m_s2"][start:].astype(float)
-    nper = min(a.shape[0], int(round(segment_s * fs)))
-    freq, psd = signal.welch(a, fs=fs, nperseg=nper, axis=0)
-    psd = psd.T  # (B, F)
+
+    def after_run_in(name):
+        # (B, samples), each variant's samples contiguous: NumPy then reduces every row alike, so a
+        # variant's metrics do not depend on how many variants are beside it
+        return np.ascontiguousarray(np.asarray(records[name][start:], float).T)
+
+    a = after_run_in("accel_m_s2")
+    nper = min(a.shape[1], int(round(segment_s * fs)))
+    freq, psd = signal.welch(a, fs=fs, nperseg=nper, axis=1)  # (B, F)
     df_f = freq[1] - freq[0]
     band = (freq >= 0.5) & (freq <= min(100.0, fs / 2))
-    inlet = records["inlet_force_N"][start:]
+    inlet = after_run_in("inlet_force_N")
     out = {
-        "accel_rms_m_s2": a.std(axis=0),
-        "accel_p2p_m_s2": a.max(axis=0) - a.min(axis=0),
-        "speed_std_m_s": records["speed_m_s"][start:].std(axis=0),
-        "peak_inlet_force_N": inlet.max(axis=0),
-        "mean_inlet_force_N": inlet.mean(axis=0),
-        "mean_drive_force_N": records["drive_force_N"][start:].mean(axis=0),
+        "accel_rms_m_s2": a.std(axis=1),
+        "accel_p2p_m_s2": a.max(axis=1) - a.min(axis=1),
+        "speed_std_m_s": after_run_in("speed_m_s").std(axis=1),
+        "peak_inlet_force_N": inlet.max(axis=1),
+        "mean_inlet_force_N": inlet.mean(axis=1),
+        "mean_drive_force_N": after_run_in("drive_force_N").mean(axis=1),
         "dominant_frequency_Hz": freq[band][np.argmax(psd[:, band], axis=1)],
     }
     fz = np.asarray(meshing_frequency(speed_m_s, pitch_m), float)

@@ -12,5 +12,5 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not (SHARED_DATA / "rig-baseline" / "dataset.toml").exists():
-        pytest.skip("../shared/data is not beside this clone")
+        pytest.skip(f"needs the shared datasets: {SHARED_DATA} (../shared/data beside the clone) is absent")
     return SHARED_DATA

@@ -24,15 +24,18 @@ BASE = {"speed_m_s": 0.15, "load_kg": 20.0, "rail": "A", "teeth": 12}
 
 
 def test_variant_in_batch_equals_single_run():
+    # float64: the ensemble (variants innermost) and run_model (links innermost) vectorise along different
+    # axes, so their operations round differently; in float64 that stays at ~1e-13 over the run, in float32
+    # it grows to ~1e-4 (the chain's own sensitivity to rounding), which would hide a real difference.
     variants = pd.DataFrame({"speed_m_s": [0.1, 0.15, 0.2], "teeth": [12, 8, 16]})
     res = ensemble(variants, speed_m_s=0.15, load_kg=20.0, rail="A", duration_s=4.0, run_in_s=2.0,
-                   segment_links=10, progress=False)
+                   segment_links=10, float64=True, progress=False)
     single = run_model(build_model(RIG, 10), PSET.for_run(0.15, 20.0, "A", 8), 4.0, dt_s=res.dt_s,
-                       progress=False).record
+                       float64=True, progress=False).record
     late = single[single.time_s >= 2.0]
     row = res.metrics.iloc[1]
-    assert row.accel_rms_m_s2 == pytest.approx(late.accel_m_s2.std(), rel=1e-3)
-    assert row.mean_drive_force_N == pytest.approx(late.drive_force_N.mean(), rel=1e-4)
+    assert row.accel_rms_m_s2 == pytest.approx(late.accel_m_s2.std(ddof=0), rel=1e-9)
+    assert row.mean_drive_force_N == pytest.approx(late.drive_force_N.mean(), rel=1e-9)
     assert row.meshing_frequency_Hz == pytest.approx(0.15 / RIG.pitch_m)
     assert res.psd.shape[0] == 3 and not res.metrics.diverged.any()
 
@@ -45,7 +48,9 @@ def test_diverging_variant_is_flagged_and_others_untouched():
     assert np.isnan(res.metrics.accel_rms_m_s2[1]) and 0 < res.metrics.diverged_at_s[1] < 3.0
     alone = run_ensemble(model, variant_params(PSET, BASE, rows.iloc[[0, 2]]), 3.0, run_in_s=1.0,
                          progress=False, dt_s=res.dt_s)
-    np.testing.assert_allclose(res.metrics.accel_rms_m_s2[[0, 2]], alone.metrics.accel_rms_m_s2, rtol=1e-5)
+    # bit for bit, float32: chunks are whole vector registers (tests/test_lane_independence.py)
+    np.testing.assert_array_equal(res.metrics.accel_rms_m_s2[[0, 2]], alone.metrics.accel_rms_m_s2)
+    np.testing.assert_array_equal(res.psd[[0, 2]], alone.psd)
 
 
 def test_new_parameter_values_do_not_recompile(monkeypatch):
@@ -86,8 +91,8 @@ def _run_devices(n: int) -> dict:
 def test_two_devices_give_the_same_results_as_one():
     one, two = _run_devices(1), _run_devices(2)
     assert one["devices"] == 1 and two["devices"] == 2
-    np.testing.assert_allclose(two["rms"], one["rms"], rtol=1e-5)
-    np.testing.assert_allclose(two["drive"], one["drive"], rtol=1e-5)
+    # bit for bit: each device runs the same chunks with the same compiled code
+    assert two["rms"] == one["rms"] and two["drive"] == one["drive"]
 
 
 SWEEP = """

@@ -303,8 +303,9 @@ def test_diverging_variants_in_a_large_ensemble_are_flagged_one_by_one():
     assert m.loc[good, values].notna().all().all() and (m.diverged_reason[good] == "").all()
     alone = run_ensemble(model, variant_params(pset, base, rows.iloc[good]), 0.6, run_in_s=0.2, progress=False,
                          dt_s=res.dt_s)
-    np.testing.assert_allclose(m.accel_rms_m_s2[good], alone.metrics.accel_rms_m_s2, rtol=1e-5)
-    np.testing.assert_allclose(m.mean_drive_force_N[good], alone.metrics.mean_drive_force_N, rtol=1e-5)
+    # bit for bit (float32): a variant's lanes take the same instructions wherever it sits in the batch
+    np.testing.assert_array_equal(m.accel_rms_m_s2[good], alone.metrics.accel_rms_m_s2)
+    np.testing.assert_array_equal(m.mean_drive_force_N[good], alone.metrics.mean_drive_force_N)
 
 
 def test_report_kill_and_resume_cycles():
