@@ -33,7 +33,6 @@ weighted bins (Hann-windowed Welch bins are correlated with their neighbours).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -42,13 +41,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchain.effects import CATALOG
-from jaxchain.io import save_figure_atomic, write_json_atomic
+from jaxchain.io import save_figure_atomic
 from jaxchain.model import ChainModel
-from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams
+from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams, field_floats
+from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset
 
-from .friction import FRICTION_NAMES, ModelSpec, RailRuns, RailSimulator, fit_friction, friction_csv_start, \
-    grid_search, levenberg_marquardt, prepare_rail
+from .friction import (
+    FRICTION_NAMES,
+    ModelSpec,
+    RailRuns,
+    RailSimulator,
+    descend,
+    fit_friction,
+    friction_csv_start,
+    grid_search,
+    prepare_rail,
+)
 from .run_residuals import LineGroup, find_lines, group_lines, residual_db
 from .spectra import spectral_residuals
 
@@ -170,22 +179,6 @@ def bic(rss: float, n_bins: int, k: int) -> float:
     return n * math.log(max(rss, 1e-300) / n) + k * math.log(n)
 
 
-class _State:
-    """The saved progress of one close-loop run (OUT/.close_loop_state.json)."""
-
-    def __init__(self, path: Path | None):
-        self.path = path
-        self.data = json.loads(path.read_text()) if path is not None and path.exists() else {}
-
-    def get(self, key):
-        return self.data.get(key)
-
-    def put(self, key, value):
-        self.data[key] = value
-        if self.path is not None:
-            write_json_atomic(self.data, self.path)
-
-
 @dataclasses.dataclass
 class _RunModel:
     """The current run-side model: fixed friction per rail, switched-on effects and their parameters."""
@@ -247,7 +240,7 @@ def _low_speed_excess(data: RailRuns, psd: np.ndarray) -> dict[str, float]:
 
 
 def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: CloseLoopConfig | None = None, *,
-               state_dir: Path | None = None, progress: bool = True, log=print) -> dict:
+               state_dir: Path | None = None, restart: bool = False, progress: bool = True, log=print) -> dict:
     """Fit, diagnose, extend and refit; returns the report (``report.json``'s content plus figure data).
 
     Args:
@@ -255,10 +248,18 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         model: the (reduced) chain model of the dataset's rig, for the runs.
         pset: material and drive to use where the dataset has no hysteresis tests, and friction where
             it has no friction.csv.
-        state_dir: where the progress is saved (an interrupted run resumes from it).
+        state_dir: where the progress is saved (an interrupted run resumes from it):
+            ``.close_loop_state.json`` (:class:`jaxchain.resume.ResumeState`, fingerprinted by the
+            dataset's files, the configuration, ``pset`` and the model) and the states of the
+            material and friction fits beside it.  A state of other inputs or settings is
+            refused (:class:`jaxchain.resume.StaleStateError`, naming what differs).
+        restart: discard the saved states and start over.
     """
     cfg = config or CloseLoopConfig()
-    state = _State(None if state_dir is None else state_dir / ".close_loop_state.json")
+    options = {"config": dataclasses.asdict(cfg), "segments": model.segments, "material": field_floats(pset.material),
+               "drive": field_floats(pset.drive), "friction": {r: field_floats(f) for r, f in pset.friction.items()}}
+    state = ResumeState(None if state_dir is None else state_dir / ".close_loop_state.json",
+                        Fingerprint.of("close-loop", files={"dataset": dataset.path}, options=options), restart=restart)
     timings = dict(state.get("timings") or {})
     report: dict = {"dataset": dataset.rig.name, "baseline": {"hysteresis_rmse_N": None, "spectral_error_db": None},
                     "effects": [], "rejected": [], "unexplained": [],
@@ -274,15 +275,15 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             from .hysteresis_data import load_hysteresis
             from .material_effects import diagnose_material
 
-            diag = diagnose_material(load_hysteresis(dataset.path), progress=progress,
+            diag = diagnose_material(load_hysteresis(dataset.path), progress=progress, restart=restart,
                                      state_file=None if state_dir is None else state_dir / ".material_state.json")
             mat = _material_json(diag)
             if state_dir is not None:  # the figures need the diagnosis, which the saved state does not keep
                 for which in ("before", "after"):
                     save_figure_atomic(diag.analysis_figure(which), state_dir / f"material_residuals_{which}.png")
-            state.put("material", mat)
+            state["material"] = (mat)
             timings["material_s"] = time.perf_counter() - t0
-            state.put("timings", timings)
+            state["timings"] = (timings)
         material = ZenerParams(**mat["material_SI"])
         effects = frozenset(mat["enabled"])
         effect_params = EffectParams(**mat["effect_params_SI"])
@@ -308,13 +309,14 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             fit = fit_friction(dataset, material, pset.drive, model, run_in_s=cfg.run_in_s, band=cfg.band,
                                starts=cfg.friction_starts, iterations=cfg.friction_iterations,
                                fit_speed_from_m_s=cfg.fit_speed_from_m_s, effects=effects,
-                               effect_params=effect_params, state_dir=state_dir, progress=progress)
+                               effect_params=effect_params, state_dir=state_dir, restart=restart,
+                               progress=progress)
             fric = {rail: [fit.rails[rail][k] for k in FRICTION_NAMES] for rail in rails}
         else:
             fric = {rail: [float(x) for x in friction_csv_start(dataset, rail)] for rail in rails}
-        state.put("friction", fric)
+        state["friction"] = (fric)
         timings["friction_s"] = time.perf_counter() - t0
-        state.put("timings", timings)
+        state["timings"] = (timings)
     current = _RunModel(material, pset.drive, {r: tuple(v) for r, v in fric.items()}, effects, effect_params)
     steady = [r for r in rails if current.friction[r][1] >= 0]
     data = {rail: prepare_rail(dataset, rail, cfg.run_in_s, cfg.band) for rail in rails}
@@ -358,13 +360,13 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             if not cands:
                 break
             rnd = {"first": len(decisions), "candidates": [_candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
-            state.put("round", rnd)
+            state["round"] = (rnd)
         for cand in map(_candidate_from_json, rnd["candidates"]):
             if any(d["name"] == cand.name for d in decisions[rnd["first"]:]):
                 continue  # decided before an interruption
             log(f"phase 4: candidate {cand.name} — {cand.evidence}")
-            decisions.append(_try_candidate(model, data, steady, current, cand, cfg, state_dir, progress))
-            state.put("decisions", decisions)
+            decisions.append(_try_candidate(model, data, steady, current, cand, cfg, state, len(decisions), progress))
+            state["decisions"] = (decisions)
         # keep only the best accepted effect of this round; the others are tried again from the extended model
         this_round = decisions[rnd["first"]:]
         accepted = [d for d in this_round if d["accepted"]]
@@ -374,14 +376,14 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                 d["accepted"], d["deferred"] = False, True
                 d["evidence"] += " (deferred: a stronger effect was added in the same round; re-examined after it)"
         rnd = None
-        state.data.pop("round", None)
-        state.put("decisions", decisions)
+        state["round"] = None
+        state["decisions"] = (decisions)
         if best is None:
             break
         current = _extended(current, best)
         evals = evaluate(current)
     timings["effects_s"] = timings.get("effects_s", 0.0) + time.perf_counter() - t0
-    state.put("timings", timings)
+    state["timings"] = (timings)
 
     # 5. final errors and what stays unexplained
     seen = {}
@@ -456,9 +458,13 @@ def _effect_fields(effects) -> list[str]:
     return [f for e in sorted(effects) for f in EFFECT_FIELDS[e]]
 
 
-def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg: CloseLoopConfig, state_dir,
-                   progress) -> dict:
-    """Fit one candidate on the steady-sliding rails' runs; the decision record."""
+def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg: CloseLoopConfig,
+                   state: ResumeState, number: int, progress) -> dict:
+    """Fit one candidate on the steady-sliding rails' runs; the decision record.
+
+    The fits' progress is kept in ``state`` under a key of the decision's ``number``, the candidate
+    and the rail, so a candidate tried again on an extended model starts afresh.
+    """
     rss0 = rss1 = 0.0
     n_bins = 0
     err0, err1 = [], []
@@ -473,13 +479,13 @@ def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg
         r0, n = _rss(d, base_psd)
         sim = RailSimulator(model, d, spec, np.concatenate([cand.starts * 3.0, cand.starts / 3.0]))
         label = f"fit {cand.name} on rail {rail}"
+        key = f"effect:{number}:{cand.name}:{rail}"
         if cand.slow_runs:
             theta, _, _ = grid_search(sim, cand.starts[0], span=np.asarray(cand.span), points=7, rounds=3,
-                                      progress=progress, label=label)
+                                      progress=progress, label=label, state=state, key=key)
         else:
-            state_file = None if state_dir is None else state_dir / f".effect_{cand.name}_{rail}_state.json"
-            theta = levenberg_marquardt(sim, cand.starts, iterations=cfg.effect_iterations,
-                                        state_file=state_file, progress=progress, label=label).theta
+            theta = descend(sim, cand.starts, iterations=cfg.effect_iterations, state=state, key=key,
+                            progress=progress, label=label).theta
         psd = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
         r1, _ = _rss(d, psd)
         rss0, rss1, n_bins = rss0 + r0, rss1 + r1, n_bins + n

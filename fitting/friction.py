@@ -23,10 +23,11 @@ decide: friction.csv was measured before the runs and may have drifted.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
+from collections.abc import MutableMapping
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -34,16 +35,25 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxchain.errors import DatasetError
-from jaxchain.io import write_json_atomic
 from jaxchain.model import ChainModel, GRAVITY_M_S2
 from jaxchain.effects import EFFECT_SCALE
-from jaxchain.params import DriveParams, EffectParams, FrictionParams, ModelParams, RunConditions, ZenerParams
+from jaxchain.params import (
+    DriveParams,
+    EffectParams,
+    FrictionParams,
+    ModelParams,
+    RunConditions,
+    ZenerParams,
+    field_floats,
+)
+from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset, Run
 from jaxchain.engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
 from jaxchain.sensor import logger_filter
 from jaxchain.simulate import choose_time_step
 from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records
 
+from ._lm import SPECTRAL, gauss_newton_covariance, lm_host
 from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
 
 PARAMETER_SCALE = {"mu0": 0.02, "G_s_per_m": 0.1, "H_m_per_N": 1e-4} | EFFECT_SCALE
@@ -230,22 +240,9 @@ class RailSimulator:
         return np.stack([10 * np.log10(psd[..., (f >= lo) & (f < hi)].mean(axis=-1)) for lo, hi in STAT_BANDS], -1)
 
 
-@dataclasses.dataclass
-class _LMState:
-    theta: list      # (C, k) scaled unknowns of every descent
-    lam: list        # (C,)
-    cost: list       # (C,)
-    iteration: int
-    start_costs: list = dataclasses.field(default_factory=list)  # (S,) cost of every start
-
-    def save(self, path: Path | None) -> None:
-        if path is not None:
-            write_json_atomic(dataclasses.asdict(self), path)
-
-
 @dataclasses.dataclass(frozen=True)
 class Descent:
-    """Result of :func:`levenberg_marquardt`.
+    """Result of :func:`descend`.
 
     Attributes:
         theta: the best descent's end point (k,); cov: its Gauss–Newton covariance (k, k), from
@@ -258,22 +255,21 @@ class Descent:
     start_costs: np.ndarray
 
 
-def levenberg_marquardt(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior: np.ndarray | None = None,
-                        prior_weight: float = 0.0, iterations: int, state_file: Path | None, progress: bool,
-                        label: str | None = None):
-    """Levenberg–Marquardt from the ``descents`` best of the starts, in the scaled unknowns z = θ/scale.
+def descend(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior: np.ndarray | None = None,
+            prior_weight: float = 0.0, iterations: int, state: MutableMapping[str, Any] | None = None,
+            key: str = "descent", progress: bool, label: str | None = None) -> Descent:
+    """Levenberg–Marquardt (:func:`fitting._lm.lm_host`) from the ``descents`` best of the starts,
+    in the scaled unknowns z = θ/scale, on the weighted dB spectral residuals.
 
     All starts are first simulated at once (one vmapped run); the descents ride
     in one simulation (C·B variants) too. The residuals of descent c
     depend on θ_c alone, so k forward-mode tangents — each moving one
     unknown of every descent — give all C Jacobians in one ``jax.jacfwd``.
-    The state is saved after every iteration to ``state_file`` and resumed from it.
+    The progress is kept in ``state[key]`` after every iteration (a
+    :class:`jaxchain.resume.ResumeState` saves it; a rerun resumes from it).
 
     Args:
         starts: (S, k) starting values of ``sim.spec.names``.
-
-    Returns:
-        a :class:`Descent`.
     """
     d, scale = sim.data, sim.spec.scale
     k = len(scale)
@@ -288,57 +284,35 @@ def levenberg_marquardt(sim: RailSimulator, starts: np.ndarray, *, descents: int
 
     resid_j = jax.jit(resid)
     jac_j = jax.jit(lambda z: jax.jacfwd(lambda dz: resid(z + dz[None, :]))(jnp.zeros(k, z.dtype)))  # (C, R, k)
-    cost_of = lambda z: np.sum(np.asarray(resid_j(jnp.asarray(z, jnp.float32))) ** 2, axis=1)  # noqa: E731
-    st = _LMState(**json.loads(state_file.read_text())) if state_file is not None and state_file.exists() else None
-    if st is None:
-        z0 = np.asarray(starts, float) / scale
-        cost0 = cost_of(z0)
-        best = np.argsort(cost0)[:max(1, descents)]
-        st = _LMState(z0[best].tolist(), [1e-2] * len(best), cost0[best].tolist(), 0, cost0.tolist())
-        st.save(state_file)
-    bar = tqdm(total=iterations, initial=st.iteration, desc=label or f"fit rail {d.rail}", disable=not progress,
-               leave=False)
-    J = None
-    while st.iteration < iterations:
-        z, lam = np.asarray(st.theta), np.asarray(st.lam)
-        zj = jnp.asarray(z, jnp.float32)
-        r, J = np.asarray(resid_j(zj), float), np.nan_to_num(np.asarray(jac_j(zj), float))
-        steps = np.stack([np.linalg.solve(Jc.T @ Jc + lc * np.diag(np.diag(Jc.T @ Jc) + 1e-9), -Jc.T @ rc)
-                          for Jc, rc, lc in zip(J, r, lam)])
-        trial = cost_of(z + steps)
-        better = trial < np.asarray(st.cost)
-        st.theta = np.where(better[:, None], z + steps, z).tolist()
-        st.cost = np.where(better, trial, st.cost).tolist()
-        st.lam = np.where(better, lam / 3, lam * 4).tolist()
-        st.iteration += 1
-        st.save(state_file)
-        bar.update(1)
-        if np.all(np.linalg.norm(steps, axis=1) < 1e-3):
-            break
-    bar.close()
-    z = np.asarray(st.theta)
-    best = int(np.argmin(st.cost))
-    if J is None:  # resumed after the last iteration
-        J = np.nan_to_num(np.asarray(jac_j(jnp.asarray(z, jnp.float32)), float))
-    J = J[best]
-    cov = np.linalg.pinv(J.T @ J) * float(st.cost[best]) / max(J.shape[0] - k, 1)
-    return Descent(z[best] * scale, cov * np.outer(scale, scale), float(st.cost[best]), np.asarray(st.start_costs))
+    out = lm_host(lambda z: np.asarray(resid_j(jnp.asarray(z, jnp.float32)), float),
+                  lambda z: np.nan_to_num(np.asarray(jac_j(jnp.asarray(z, jnp.float32)), float)),
+                  np.asarray(starts, float) / scale, iterations=iterations, descents=descents, rule=SPECTRAL,
+                  state=state, key=key, progress=progress, label=label or f"fit rail {d.rail}")
+    cov = gauss_newton_covariance(out.jacobian, out.cost, out.jacobian.shape[0])
+    return Descent(out.theta * scale, cov * np.outer(scale, scale), out.cost, out.start_costs)
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
-                progress: bool, label: str | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+                progress: bool, label: str | None = None, state: MutableMapping[str, Any] | None = None,
+                key: str = "grid") -> tuple[np.ndarray, np.ndarray, float]:
     """Derivative-free fit on statistics (band levels in dB) for chaotic (stick–slip) records.
 
     The unknowns with a positive ``span`` (in the friction fit μ0 and G; H is
     held) are searched: each round evaluates a grid of ``points`` per unknown
     as one vmapped simulation and re-centres a grid of a third the span on the
     best point. Returns (θ, std of θ from the spread of the best 10 % of the
-    last grid, cost).
+    last grid, cost). Each finished round is kept in ``state[key]`` (a
+    :class:`jaxchain.resume.ResumeState` saves it; a rerun resumes from it).
     """
     target = sim.statistics_db(sim.data.psd)
-    centre, half = np.asarray(theta0, float), np.asarray(span, float) / 2
-    best, cost = centre, np.inf
-    for _ in tqdm(range(rounds), desc=label or f"grid fit rail {sim.data.rail}", disable=not progress, leave=False):
+    saved = None if state is None else state.get(key)
+    if saved is None:
+        saved = {"round": 0, "centre": list(map(float, theta0)), "half": list(np.asarray(span, float) / 2),
+                 "best": list(map(float, theta0)), "cost": None, "std": [0.0] * len(theta0)}
+    centre, half, best, std = (np.asarray(saved[k], float) for k in ("centre", "half", "best", "std"))
+    cost = np.inf if saved["cost"] is None else float(saved["cost"])
+    for done in tqdm(range(int(saved["round"]), rounds), desc=label or f"grid fit rail {sim.data.rail}",
+                     disable=not progress, leave=False):
         axes = [np.linspace(c - h, c + h, points) if h > 0 else np.array([c]) for c, h in zip(centre, half)]
         cand = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(centre))
         stats = sim.statistics_db(sim.psd(jnp.asarray(cand, jnp.float32)))
@@ -349,6 +323,9 @@ def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, poi
         order = np.argsort(costs)[: max(2, len(costs) // 10)]
         std = cand[order].std(axis=0)
         centre, half = best, half / 3
+        if state is not None:
+            state[key] = {"round": done + 1, "centre": centre.tolist(), "half": half.tolist(), "best": best.tolist(),
+                          "cost": cost, "std": std.tolist()}
     return best, std, cost
 
 
@@ -395,26 +372,40 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                  starts: int = 5, descents: int = 1, iterations: int = 5, fit_speed_from_m_s: float = 0.15,
                  prior_weight: float = 0.0, grid_points: int = 5, grid_rounds: int = 3,
                  effects: frozenset[str] = frozenset(), effect_params: EffectParams = EffectParams(),
-                 state_dir: Path | None = None, progress: bool = True) -> FrictionFit:
+                 state_dir: Path | None = None, restart: bool = False, progress: bool = True) -> FrictionFit:
     """Fit μ0, G, H of every rail (or ``rails``) to the rail's runs.
 
     A rail whose friction.csv gradient is negative is fitted on statistics by
     :func:`grid_search` (stick–slip is chaotic). On the others, a grid of
     ``starts``² points around the friction.csv plane (:func:`start_grid`) is
-    simulated at once and :func:`levenberg_marquardt` descends from the
+    simulated at once and :func:`descend` descends from the
     ``descents`` best. The
     gradient fit uses the runs at ``fit_speed_from_m_s`` and above (there the
     friction shows in the meshing harmonics; the slow runs' spectra lie mostly
     at the noise floor and would cost as much to differentiate); the errors
     before and after are reported for every run. ``effects`` with
     ``effect_params``: model extensions held fixed during the fit.
+
+    With ``state_dir``, each rail's progress is saved in
+    ``state_dir/.friction_<rail>_state.json`` (:class:`jaxchain.resume.ResumeState`,
+    fingerprinted by the dataset's files and every setting above) and a rerun
+    resumes from it; a state of other inputs or settings is refused
+    (:class:`jaxchain.resume.StaleStateError`) unless ``restart``.
     """
     spec = ModelSpec(material, drive, effects=frozenset(effects), effect_params=effect_params)
     rails = rails or sorted({r.rail for r in dataset.runs})
     out_rails, per_run, spectra, seconds, landscape = {}, {}, {}, {}, {}
     before_all, after_all = [], []
+    settings = {"material": field_floats(material), "drive": field_floats(drive), "effects": sorted(effects),
+                "effect_params": field_floats(effect_params), "segments": model.segments, "run_in_s": run_in_s,
+                "band": list(band), "starts": starts, "descents": descents, "iterations": iterations,
+                "fit_speed_from_m_s": fit_speed_from_m_s, "prior_weight": prior_weight, "grid_points": grid_points,
+                "grid_rounds": grid_rounds}
     for rail in rails:
         t0 = time.perf_counter()
+        state = ResumeState(None if state_dir is None else Path(state_dir) / f".friction_{rail}_state.json",
+                            Fingerprint.of("fit-friction", files={"dataset": dataset.path},
+                                           options=settings | {"rail": rail}), restart=restart)
         start = friction_csv_start(dataset, rail)
         data = prepare_rail(dataset, rail, run_in_s, band)
         cand = start_grid(start, starts)
@@ -423,15 +414,14 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
             fit_data = data
             sim = RailSimulator(model, data, spec, theta_range)
             theta, std, _ = grid_search(sim, start, span=np.array([0.3 * start[0], 2.0 * abs(start[1]), 0.0]),
-                                        points=grid_points, rounds=grid_rounds, progress=progress)
+                                        points=grid_points, rounds=grid_rounds, progress=progress, state=state)
             method = "grid search on band statistics (stick–slip)"
         else:
             fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in data.runs])
             fit_data = data.subset(fast) if fast.sum() >= 2 else data
             sim = RailSimulator(model, fit_data, spec, theta_range)
-            state = None if state_dir is None else state_dir / f".friction_{rail}_state.json"
-            descent = levenberg_marquardt(sim, cand, descents=descents, prior=start, prior_weight=prior_weight,
-                                          iterations=iterations, state_file=state, progress=progress)
+            descent = descend(sim, cand, descents=descents, prior=start, prior_weight=prior_weight,
+                              iterations=iterations, state=state, progress=progress)
             theta, std = descent.theta, np.sqrt(np.clip(np.diag(descent.cov), 0, None))
             landscape[rail] = (cand, descent.start_costs)
             method = "Levenberg–Marquardt, forward-mode Jacobian"

@@ -38,6 +38,7 @@ from scipy.stats import qmc
 from jaxchain.io import save_figure_atomic, write_json_atomic
 from jaxchain.params import ZenerParams
 
+from ._lm import gauss_newton_covariance, lm_scan, sum_of_squares
 from .hysteresis_data import HysteresisData, load_hysteresis
 from .tensile import SMOOTHING_METHODS, drive_displacement, element_strain, force_history
 
@@ -245,9 +246,6 @@ def _solve(theta0, learning_rate, coarse, full, *, adam_steps: int, lm_steps: in
     def batched(problem):
         return jax.vmap(lambda th: _residuals_and_jacobian(th, *problem))
 
-    def sse(r):
-        return jnp.where(jnp.all(jnp.isfinite(r), axis=-1), jnp.sum(r * r, axis=-1), jnp.inf)
-
     optimizer = optax.adam(optax.cosine_decay_schedule(learning_rate, max(adam_steps, 1), alpha=0.05))
     coarse_both, coarse_n = batched(coarse), coarse[-1].sum()
 
@@ -260,32 +258,10 @@ def _solve(theta0, learning_rate, coarse, full, *, adam_steps: int, lm_steps: in
         return (jnp.clip(optax.apply_updates(theta, updates), -THETA_BOUND, THETA_BOUND), state), None
 
     (theta, _), _ = jax.lax.scan(adam_step, (theta0, optimizer.init(theta0)), None, length=adam_steps)
-    adam_mse = sse(jax.vmap(lambda th: _residuals(th, *coarse))(theta)) / coarse_n
+    adam_mse = sum_of_squares(jax.vmap(lambda th: _residuals(th, *coarse))(theta)) / coarse_n
 
-    both = batched(full)
-
-    def lm_step(carry, _):
-        theta, lam, r, jac, cost = carry
-        a = jnp.einsum("smk,sml->skl", jac, jac)
-        g = jnp.einsum("smk,sm->sk", jac, r)
-        diag = jnp.diagonal(a, axis1=1, axis2=2)
-        damping = lam[:, None] * (diag + 1e-12 * jnp.max(diag, axis=1, keepdims=True))
-        step = jnp.linalg.solve(a + jax.vmap(jnp.diag)(damping), -g[..., None])[..., 0]
-        trial = jnp.clip(theta + jnp.where(jnp.isfinite(step), step, 0.0), -THETA_BOUND, THETA_BOUND)
-        r_t, jac_t = both(trial)
-        cost_t = sse(r_t)
-        ok = cost_t < cost
-        theta = jnp.where(ok[:, None], trial, theta)
-        r = jnp.where(ok[:, None], r_t, r)
-        jac = jnp.where(ok[:, None, None], jac_t, jac)
-        lam = jnp.clip(jnp.where(ok, lam * 0.3, lam * 4.0), 1e-12, 1e12)
-        return (theta, lam, r, jac, jnp.minimum(cost, cost_t)), None
-
-    r, jac = both(theta)
-    lam0 = jnp.full(theta.shape[0], 1e-3)
-    (theta, _, r, jac, cost), _ = jax.lax.scan(lm_step, (theta, lam0, r, jac, sse(r)), None, length=lm_steps)
-    best = jnp.argmin(cost)
-    return theta, cost, adam_mse, r[best], jac[best]
+    theta, cost, r, jac = lm_scan(batched(full), theta, steps=lm_steps, lower=-THETA_BOUND, upper=THETA_BOUND)
+    return theta, cost, adam_mse, r, jac
 
 
 @dataclasses.dataclass(frozen=True)
@@ -555,10 +531,8 @@ def _result(
 ) -> HysteresisFit:
     """Statistics of the optimum θ (5,) from its residuals r (M,) and ∂r/∂θ (M, 5)."""
     values = problem.reference_si * np.exp(theta)
-    jac = jac_theta / values  # ∂r/∂p, SI
     n = problem.n_samples
-    sigma2 = float(r @ r) / (n - 5)
-    cov = sigma2 * np.linalg.inv(jac.T @ jac)
+    cov = gauss_newton_covariance(jac_theta, float(r @ r), n) * np.outer(values, values)  # θ → p = p_ref·e^θ
     std = np.sqrt(np.diag(cov))
     per_test = r.reshape(problem.mask.shape)
     counts = problem.mask.sum(axis=1)

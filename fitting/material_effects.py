@@ -114,6 +114,7 @@ from jaxchain.effects import EFFECT_FIELDS, MATERIAL_EFFECTS
 from jaxchain.io import write_json_atomic
 from jaxchain.params import EffectParams, ZenerParams
 
+from ._lm import gauss_newton_covariance, lm_scan
 from .hysteresis import (
     PAPER_UNITS,
     PARAMETERS,
@@ -543,46 +544,13 @@ _residuals_jit = jax.jit(_residuals)
 
 @functools.partial(jax.jit, static_argnames=("lm_steps",))
 def _lm_solve(theta0, active, lower, upper, scales, dt, strain, force, mask, *, lm_steps):
-    """Levenberg–Marquardt (Marquardt's diagonal scaling) from every start at once.
+    """:func:`fitting._lm.lm_scan` from every start at once; the entries of θ with ``active`` = 0 do not move.
 
-    The entries of θ with ``active`` = 0 do not move.  Returns θ (S, 8), the
-    sum of squared residuals (S,), and the residuals (M,) and Jacobian (M, 8)
-    of the best start.
+    Returns θ (S, 8), the sum of squared residuals (S,), and the residuals (M,)
+    and Jacobian (M, 8) of the best start.
     """
     both = jax.vmap(lambda th: _residuals_and_jacobian(th, active, scales, dt, strain, force, mask))
-    frozen = jnp.diag(1.0 - active)
-
-    def sse(r):
-        return jnp.where(jnp.all(jnp.isfinite(r), axis=-1), jnp.sum(r * r, axis=-1), jnp.inf)
-
-    def lm_step(carry, first):
-        theta, lam, r, jac, cost = carry
-        jac_a = jac * active
-        a = jnp.einsum("smk,sml->skl", jac_a, jac_a)
-        g = jnp.einsum("smk,sm->sk", jac_a, r)
-        diag = jnp.diagonal(a, axis1=1, axis2=2)
-        damping = lam[:, None] * (diag + 1e-12 * jnp.max(diag, axis=1, keepdims=True))
-        step = jnp.linalg.solve(a + jax.vmap(jnp.diag)(damping) + frozen, -g[..., None])[..., 0] * active
-        step = jnp.where(first | ~jnp.isfinite(step), 0.0, step)  # the first pass only evaluates the starts
-        trial = jnp.clip(theta + step, lower, upper)
-        r_t, jac_t = both(trial)
-        cost_t = sse(r_t)
-        ok = cost_t < cost
-        theta = jnp.where(ok[:, None], trial, theta)
-        r = jnp.where(ok[:, None], r_t, r)
-        jac = jnp.where(ok[:, None, None], jac_t, jac)
-        lam = jnp.where(first, lam, jnp.clip(jnp.where(ok, lam * 0.3, lam * 4.0), 1e-12, 1e12))
-        return (theta, lam, r, jac, jnp.minimum(cost, cost_t)), None
-
-    # one copy of the model in the compiled loop: the residuals start as zeros with an infinite cost,
-    # and the first pass (step 0) evaluates the starts
-    s, p = theta0.shape
-    m = strain.size
-    init = (theta0, jnp.full(s, 1e-3), jnp.zeros((s, m), theta0.dtype), jnp.zeros((s, m, p), theta0.dtype),
-            jnp.full(s, jnp.inf, theta0.dtype))
-    (theta, _, r, jac, cost), _ = jax.lax.scan(lm_step, init, jnp.arange(lm_steps + 1) == 0)
-    best = jnp.argmin(cost)
-    return theta, cost, r[best], jac[best]
+    return lm_scan(both, theta0, steps=lm_steps, active=active, lower=lower, upper=upper)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -759,10 +727,7 @@ def fit_with_effects(
     mat, fx = _params_at(th, effects, scales)
     # Fisher covariance of the fitted entries of θ; delta method to the reported SI parameters
     n, on = arrays.n_samples, np.flatnonzero(active)
-    sigma2 = float(r @ r) / max(n - on.size, 1)
-    cov = np.zeros((_N_THETA, _N_THETA))
-    j = jac[:, on]
-    cov[np.ix_(on, on)] = sigma2 * np.linalg.pinv(j.T @ j)
+    cov = gauss_newton_covariance(jac, float(r @ r), n, active)
     std = {}
     if "maxwell2" in effects:
         v = _effect_values(effects, fx)["maxwell2"]

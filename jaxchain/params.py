@@ -123,6 +123,11 @@ class ModelParams:
     effects: EffectParams = EffectParams()
 
 
+def field_floats(params) -> dict[str, float]:
+    """{field: value} of a parameter dataclass with scalar leaves, as Python floats (for JSON)."""
+    return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
+
+
 def check_finite_params(p) -> None:
     """Raise ValueError naming the first parameter leaf that holds NaN or inf."""
     for path, leaf in jax.tree_util.tree_flatten_with_path(p)[0]:

@@ -6,6 +6,7 @@ in the files says what is in it. The noise-floor error is the spectral error
 the true model itself makes against the noisy records.
 """
 
+import dataclasses
 import json
 
 import jax.numpy as jnp
@@ -132,26 +133,44 @@ def test_names_the_material_effect_in_tensile_tests(name, tmp_path_factory, tmp_
 
 def test_interrupted_close_loop_resumes_to_the_same_report(tmp_path_factory, tmp_path, monkeypatch):
     """Interrupted (Ctrl-C) after the first saved iteration of a candidate fit, then run again on its state."""
-    import fitting.friction as friction
+    import fitting._lm as lm
 
     effects, fx, runs = CASES["drive_ripple"]
     ds = _dataset(tmp_path_factory, "drive_ripple", effects, fx, runs)
     whole = _REPORTS.get("drive_ripple") or _close_loop(ds, tmp_path_factory.mktemp("whole"))
-    save, calls = friction._LMState.save, []
+    save, calls = lm._save, []
 
-    def interrupting_save(self, path):
-        save(self, path)
-        calls.append(path)
+    def interrupting_save(state, key, progress):
+        save(state, key, progress)
+        calls.append(key)
         if len(calls) == 2:  # the starts' state and one finished iteration are on disk
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(friction._LMState, "save", interrupting_save)
+    monkeypatch.setattr(lm, "_save", interrupting_save)
     with pytest.raises(KeyboardInterrupt):
         _close_loop(ds, tmp_path)
-    assert (tmp_path / ".close_loop_state.json").exists() and list(tmp_path.glob(".effect_*_state.json"))
-    monkeypatch.setattr(friction._LMState, "save", save)
+    saved = json.loads((tmp_path / ".close_loop_state.json").read_text())["data"]
+    assert saved[calls[-1]]["iteration"] == 1  # the candidate fit's progress is in the close loop's state
+    monkeypatch.setattr(lm, "_save", save)
     resumed = _close_loop(ds, tmp_path)
     assert [e["name"] for e in resumed["effects"]] == [e["name"] for e in whole["effects"]]
     for key, value in whole["effects"][0]["params"].items():
         assert resumed["effects"][0]["params"][key] == pytest.approx(value, rel=1e-6), key
     assert resumed["final"]["spectral_error_db"] == pytest.approx(whole["final"]["spectral_error_db"], rel=1e-6)
+
+
+def test_state_of_other_settings_is_refused(tmp_path_factory, tmp_path):
+    """A close-loop state saved with other settings is refused, naming the option; --restart discards it."""
+    from jaxchain.resume import StaleStateError
+
+    effects, fx, runs = CASES["drive_ripple"]
+    ds = _dataset(tmp_path_factory, "drive_ripple", effects, fx, runs)
+    other = dataclasses.replace(CFG, max_effects=0)
+    close_loop(ds, build_model(ds.rig, K), load_params(), other, state_dir=tmp_path, progress=False,
+               log=lambda m: None)
+    with pytest.raises(StaleStateError, match="max_effects"):
+        close_loop(ds, build_model(ds.rig, K), load_params(), CFG, state_dir=tmp_path, progress=False,
+                   log=lambda m: None)
+    report = close_loop(ds, build_model(ds.rig, K), load_params(), dataclasses.replace(other, run_in_s=4.0),
+                        state_dir=tmp_path, restart=True, progress=False, log=lambda m: None)
+    assert report["effects"] == []

@@ -1,0 +1,66 @@
+"""The fits give the results they gave before they shared one solver (issue 11: a redesign, not new physics).
+
+tests/fixtures/fit_regression.json holds the results of the small fits of
+tests/_fit_regression_cases.py as the pre-refactor code (commit 8bec030)
+computed them, with the command that made it; here the current code runs the
+same fits.  Tolerances: p1–p5 to 1e-6 relative, the spectral fits to 1e-4
+(float32 simulations), the close-loop report the same decisions and numbers.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import _fit_regression_cases as cases
+
+SAVED = json.loads((Path(__file__).parent / "fixtures" / "fit_regression.json").read_text())
+
+
+def test_fixture_says_how_it_was_made():
+    assert SAVED["made_by"].startswith("PYTHONPATH=. python3 tests/fixtures/make_fit_regression.py")
+    assert SAVED["commit"]
+
+
+def test_hysteresis_fit_is_unchanged():
+    now, before = cases.hysteresis_case(), SAVED["hysteresis"]
+    np.testing.assert_allclose(now["params_si"], before["params_si"], rtol=1e-6)
+    np.testing.assert_allclose(now["start_losses_N2"], before["start_losses_N2"], rtol=1e-6)
+    np.testing.assert_allclose(now["std_si"], before["std_si"], rtol=1e-6)
+
+
+def test_material_diagnosis_is_unchanged():
+    now, before = cases.material_case(), SAVED["material"]
+    assert now["effects"] == before["effects"]
+    assert [(d["name"], d["accepted"]) for d in now["decisions"]] == [(d["name"], d["accepted"])
+                                                                      for d in before["decisions"]]
+    np.testing.assert_allclose(now["params_si"], before["params_si"], rtol=1e-6)
+    np.testing.assert_allclose(now["maxwell2_si"], before["maxwell2_si"], rtol=1e-6)
+    np.testing.assert_allclose([d["delta_bic"] for d in now["decisions"]],
+                               [d["delta_bic"] for d in before["decisions"]], rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_friction_fit_is_unchanged(tmp_path):
+    now, before = cases.friction_case(tmp_path), SAVED["friction"]
+    np.testing.assert_allclose(now["theta"], before["theta"], rtol=1e-4)
+    np.testing.assert_allclose(now["std"], before["std"], rtol=1e-3)
+    np.testing.assert_allclose(now["start_costs"], before["start_costs"], rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_close_loop_report_is_unchanged(tmp_path):
+    now, before = cases.close_loop_case(tmp_path), SAVED["close_loop"]
+    assert [e["name"] for e in now["effects"]] == [e["name"] for e in before["effects"]]
+    assert [e["name"] for e in now["rejected"]] == [e["name"] for e in before["rejected"]]
+    for e_now, e_before in zip(now["effects"] + now["rejected"], before["effects"] + before["rejected"]):
+        for k, v in e_before["params"].items():
+            assert e_now["params"][k] == pytest.approx(v, rel=1e-4), k
+        assert e_now["criterion_gain"] == pytest.approx(e_before["criterion_gain"], rel=1e-4)
+    assert now["final"]["spectral_error_db"] == pytest.approx(before["final"]["spectral_error_db"], rel=1e-4)
+    assert now["baseline"] == before["baseline"]
+    assert [(u["order_of"], u["runs"]) for u in now["unexplained"]] == [(u["order_of"], u["runs"])
+                                                                        for u in before["unexplained"]]
