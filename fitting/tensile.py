@@ -59,13 +59,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
-from jaxchain.effects import MATERIAL_EFFECTS, check_effects
-from jaxchain.material import (
-    elastic_strain,
-    maxwell_arm_step,
-    stiffening_k1,
-    zener_step,
-)
+from jaxchain.effects import EFFECT_FIELDS, REGISTRY, Effect, check_effects, effects_where
+from jaxchain.material import elastic_strain, zener_step
 from jaxchain.params import EffectParams, ZenerParams
 
 from .hysteresis_data import HysteresisTest
@@ -122,27 +117,33 @@ def material_effects(effects) -> frozenset[str]:
     """The static set of switched-on effects, checked: only effects of the element law.
 
     Raises:
-        ValueError: an unknown name, or an effect that is not one of
-            :data:`jaxchain.effects.MATERIAL_EFFECTS` (a tensile test has no drive or friction).
+        ValueError: an unknown name, or an effect that does not enter the element law
+            (``where != "material"`` in :data:`jaxchain.effects.REGISTRY`: a tensile test has no drive or friction).
     """
     names = check_effects(effects)
-    other = names - set(MATERIAL_EFFECTS)
+    other = {n for n in names if REGISTRY[n].where != "material"}
     if other:
-        raise ValueError(
-            f"the tensile model has only the material effects {list(MATERIAL_EFFECTS)}; got {sorted(other)}"
-        )
+        material = [n for n, e in REGISTRY.items() if e.where == "material"]
+        raise ValueError(f"the tensile model has only the material effects {material}; got {sorted(other)}")
     return names
+
+
+def _arms(effects: frozenset[str]) -> tuple[Effect, ...]:
+    """The switched-on effects with a parallel element (one force state each), in registry order."""
+    return tuple(e for e in effects_where(effects, "material") if e.tensile is not None and e.tensile.arm_step)
 
 
 def _element_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects: frozenset[str],
                   fx: EffectParams):
-    """One frozen-coefficient step of the element state (F_z, F_arm)."""
-    f_z, f_arm = state
-    k1_extra = stiffening_k1(strain_old, fx.stiffening_p6_N_per_m2) if "stiffening" in effects else 0.0
+    """One frozen-coefficient step of the element state (F_z, F_arm…), through the registry's tensile terms."""
+    f_z, *arms = state
+    k1_extra = 0.0
+    for e in effects_where(effects, "material"):
+        if e.tensile is not None and e.tensile.k1_extra is not None:
+            k1_extra = k1_extra + e.tensile.k1_extra(strain_old, fx)
     f_z = zener_step(f_z, strain_old, strain_new, dt_s, mat, k1_extra=k1_extra)
-    if "maxwell2" in effects:
-        f_arm = maxwell_arm_step(f_arm, strain_old, strain_new, dt_s, fx.maxwell2_k_N_per_m, fx.maxwell2_d_Ns_per_m)
-    return f_z, f_arm
+    arms = [e.tensile.arm_step(f, strain_old, strain_new, dt_s, fx) for e, f in zip(_arms(effects), arms)]
+    return (f_z, *arms)
 
 
 def element_state_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects: frozenset[str],
@@ -154,8 +155,8 @@ def element_state_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, ef
     docstring), the element force is F_z + F_arm.
 
     Args:
-        state: (F_z, F_arm) at the start, N, each shape (...); F_arm stays 0
-            unless ``maxwell2`` is on.
+        state: (F_z, F_arm…) at the start, N, each shape (...): the Zener solid's force
+            and one force per switched-on parallel element (``maxwell2``'s arm).
         strain_old, strain_new: element strain E at the start and end, m, shape (...).
         dt_s: interval in s, broadcastable to (...).
         mat: Zener_M parameters (SI).
@@ -163,7 +164,7 @@ def element_state_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, ef
         effect_params: their parameters (SI).
 
     Returns:
-        (F_z, F_arm) at the end, N.
+        (F_z, F_arm…) at the end, N.
     """
     full = _element_step(state, strain_old, strain_new, dt_s, mat, effects, effect_params)
     strain_mid = 0.5 * (strain_old + strain_new)
@@ -174,11 +175,7 @@ def element_state_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, ef
 
 def _effect_shape(effects: frozenset[str], fx: EffectParams) -> tuple[int, ...]:
     """Broadcast shape of the parameters of the switched-on effects."""
-    shapes = []
-    if "maxwell2" in effects:
-        shapes += [jnp.shape(fx.maxwell2_k_N_per_m), jnp.shape(fx.maxwell2_d_Ns_per_m)]
-    if "stiffening" in effects:
-        shapes.append(jnp.shape(fx.stiffening_p6_N_per_m2))
+    shapes = [jnp.shape(getattr(fx, f)) for n in sorted(effects) for f in EFFECT_FIELDS[n]]
     return jnp.broadcast_shapes(*shapes) if shapes else ()
 
 
@@ -227,12 +224,13 @@ def _force_history_effects(mat: ZenerParams, dt_s, strain_m, effects: frozenset[
         state, strain_old = carry
         dt, strain_new = x
         state = element_state_step(state, strain_old, strain_new, dt, mat, effects, fx)
-        return (state, strain_new), state[0] + state[1]
+        return (state, strain_new), sum(state[1:], state[0])
 
     shape = jnp.broadcast_shapes(strain_m.shape[:-1], jnp.shape(mat.p1_N_per_m), _effect_shape(effects, fx))
     force0 = jnp.zeros(shape, strain_m.dtype)
     xs = (jnp.moveaxis(dt_s, -1, 0), jnp.moveaxis(strain_m[..., 1:], -1, 0))
-    _, forces = jax.lax.scan(step, ((force0, force0), jnp.broadcast_to(strain_m[..., 0], shape)), xs)
+    state0 = (force0,) * (1 + len(_arms(effects)))
+    _, forces = jax.lax.scan(step, (state0, jnp.broadcast_to(strain_m[..., 0], shape)), xs)
     return jnp.concatenate([force0[..., None], jnp.moveaxis(forces, 0, -1)], axis=-1)
 
 
@@ -377,12 +375,12 @@ def _machine_chunk(state, mat, rate, f_min, f_max, reversals_total, tick_s, samp
                    effects=frozenset(), effect_params=None):
     """``samples`` samples of the machine at ``ticks`` control ticks per sample.
 
-    The force state is F (no effects) or (F_z, F_arm); the controller watches
-    the element force F_z + F_arm.
+    The force state is F (no effects) or (F_z, F_arm…); the controller watches
+    the element force F_z + ΣF_arm.
     """
 
     def total(force):
-        return force[0] + force[1] if effects else force
+        return sum(force[1:], force[0]) if effects else force
 
     def tick(carry, _):
         disp, force, direction, reversals = carry
@@ -457,7 +455,7 @@ def virtual_tensile_test(
     chunk = 4096
     with jax.enable_x64(True):
         mat = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), mat)
-        force0 = (jnp.float64(0.0), jnp.float64(0.0)) if effects else jnp.float64(0.0)
+        force0 = (jnp.float64(0.0),) * (1 + len(_arms(effects))) if effects else jnp.float64(0.0)
         extra = {"effects": effects, "effect_params": _as_float64(EffectParams() if effect_params is None
                                                                    else effect_params)} if effects else {}
         state = (jnp.float64(0.0), force0, jnp.float64(1.0), jnp.int32(0))

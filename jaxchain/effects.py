@@ -1,4 +1,4 @@
-"""The catalog of model extensions: effects a real rig may show and the base model (MODEL.md) lacks.
+"""The registry of model extensions: effects a real rig may show and the base model (MODEL.md) lacks.
 
 Each effect is a declared, differentiable term of the same model with its own
 parameters (fields of :class:`EffectParams`, SI units) and is *off* unless its
@@ -24,51 +24,100 @@ name               term                                                   parame
                    locked to any order; outside the diagnosis' catalog,
                    for virtual rigs that test "unexplained")
 =================  =====================================================  ==========================================
+
+Each effect is one :class:`Effect` entry of :data:`REGISTRY`: its parameters
+(units, natural scales, bounds), where it enters the model (``where``), the
+chain term the stepper calls, its terms in the tensile model (material
+effects), the residual signature that points to it, its starts, and which of
+its parameters a fit moves and which are read off residual lines and held.
+Adding an effect is one entry (:func:`register`), its term, and its fields in
+:class:`jaxchain.params.EffectParams` (or a subclass of it).  The tables
+:data:`CATALOG`, :data:`MATERIAL_EFFECTS`, :data:`EFFECT_FIELDS` and
+:data:`EFFECT_SCALE` are read from the registry.
 """
 
 from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
 
 import jax.numpy as jnp
 from jax.scipy.special import i0e
 
 from .drive import reference_speed, reference_travel
+from .material import maxwell_arm_step, stiffening_k1
 from .params import EffectParams
 
-CATALOG = ("maxwell2", "stiffening", "drive_ripple", "pitch_pattern", "meshing_impact", "stribeck")
-"""The effects the loop closing (``jaxchain close-loop``) considers."""
 
-ALL_EFFECTS = CATALOG + ("fixed_ripple",)
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """One parameter of an effect: a field of :class:`EffectParams` (SI, unit in the name).
 
-MATERIAL_EFFECTS = ("maxwell2", "stiffening")
-"""Effects of the element law: seen in hysteresis tests as well as in runs."""
+    Attributes:
+        field: the field name; unit: its unit, in words; scale: its natural magnitude
+            (the step scale of the spectral fits); lower, upper: physical bounds.
+    """
 
-EFFECT_FIELDS = {
-    "maxwell2": ("maxwell2_k_N_per_m", "maxwell2_d_Ns_per_m"),
-    "stiffening": ("stiffening_p6_N_per_m2",),
-    "drive_ripple": ("ripple_amplitude", "ripple_ratio"),
-    "pitch_pattern": ("pitch_deviation_m", "pitch_cavities"),
-    "meshing_impact": ("impact_N_s_per_m_s",),
-    "stribeck": ("stribeck_dmu", "stribeck_v_s_m_s"),
-    "fixed_ripple": ("fixed_ripple_amplitude", "fixed_ripple_hz"),
-}
-"""The parameters (fields of :class:`EffectParams`) of each effect."""
-
-EFFECT_SCALE = {
-    "maxwell2_k_N_per_m": 1.0e5, "maxwell2_d_Ns_per_m": 1.0e7, "stiffening_p6_N_per_m2": 1.0e8,
-    "ripple_amplitude": 1.0e-2, "ripple_ratio": 1.0, "pitch_deviation_m": 1.0e-4, "pitch_cavities": 1.0,
-    "impact_N_s_per_m_s": 1.0, "stribeck_dmu": 0.05, "stribeck_v_s_m_s": 0.02,
-    "fixed_ripple_amplitude": 1.0e-2, "fixed_ripple_hz": 1.0,
-}
-"""Natural magnitude of each effect parameter (SI), the step scale of fits."""
+    field: str
+    unit: str
+    scale: float
+    lower: float = -math.inf
+    upper: float = math.inf
 
 
-def check_effects(effects) -> frozenset[str]:
-    """The static set of switched-on effects, checked against the catalog."""
-    names = frozenset(effects)
-    unknown = names - set(ALL_EFFECTS)
-    if unknown:
-        raise ValueError(f"unknown effect(s) {sorted(unknown)}; the catalog has {list(ALL_EFFECTS)}")
-    return names
+@dataclasses.dataclass(frozen=True)
+class TensileTerm:
+    """How a material effect enters the element law of the chain and of the tensile model.
+
+    Attributes:
+        k1_extra: (strain (m), effect params) → addition to k1 (N/m), or None.
+        arm_step: (arm force, strain_old, strain_new, dt, effect params) → arm force: a
+            parallel element whose force adds to the element force (one state per effect), or None.
+    """
+
+    k1_extra: Callable | None = None
+    arm_step: Callable | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Effect:
+    """One model extension.
+
+    Attributes:
+        name: the name in the static set ``effects``.
+        where: ``"material"`` (the element law: chain and tensile test), ``"drive"`` (the
+            sprocket's tooth position: ``chain_term`` gives its offset and rate), ``"force"``
+            (a force on the held links), ``"friction"`` (a rise of μ).
+        parameters: its parameters.
+        chain_term: the function the chain stepper calls for it (:mod:`jaxchain.stepper`).
+        tensile: its terms in the element law (material effects only).
+        signature: the residual signature that points to it, in words.
+        fitted: the parameters a fit moves; held: those read off a residual line and held.
+        starts: starting values of ``fitted``, one tuple per start (run-side effects, SI; the
+            material fits build theirs from the model the effect is added to).
+        slow_runs: fitted on the slow runs' band statistics (stick–slip), derivative-free.
+        span: the full width of that grid search per fitted parameter.
+        in_catalog: considered by the loop closing (``jaxchain close-loop``).
+    """
+
+    name: str
+    where: str
+    parameters: tuple[Parameter, ...]
+    chain_term: Callable | None = None
+    tensile: TensileTerm | None = None
+    signature: str = ""
+    fitted: tuple[str, ...] = ()
+    held: tuple[str, ...] = ()
+    starts: tuple[tuple[float, ...], ...] = ()
+    slow_runs: bool = False
+    span: tuple[float, ...] = ()
+    in_catalog: bool = True
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """The names of its parameters (fields of :class:`EffectParams`)."""
+        return tuple(p.field for p in self.parameters)
 
 
 IMPACT_CONCENTRATION = 20.0
@@ -80,34 +129,30 @@ def _ripple(phase, phase_rate, amplitude_m):
     return amplitude_m * (1.0 - jnp.cos(phase)), amplitude_m * phase_rate * jnp.sin(phase)
 
 
-def drive_motion(effects: frozenset[str], e: EffectParams, t, speed_m_s, pitch_m, teeth):
-    """Extra offset (m) and speed (m/s) of the sprocket's tooth position from the drive effects.
-
-    ``drive_ripple``: the sprocket speed is ω(1 + a·sin ψ) with ψ = ratio·θ_ref
-    (θ_ref the sprocket's reference angle), so the chain gains
-    (z·p/2π)(a/ratio)(1 − cos ψ). ``fixed_ripple``: ψ = 2π·f·t, amplitude
-    a·v_n/(2πf). ``pitch_pattern``: the engaged link's pitch error
-    δ·cos(2πk/c) accumulates to δ·(c/2π)·sin(2π·X_ref/(c·p)) (smoothed over
-    the engagement). Each offset's rate is its exact time derivative.
-    """
-    offset = speed = 0.0
+def ripple_motion(e: EffectParams, t, speed_m_s, pitch_m, teeth):
+    """``drive_ripple``: the sprocket speed is ω(1 + a·sin ψ) with ψ = ratio·θ_ref (θ_ref the
+    sprocket's reference angle), so the chain gains (z·p/2π)(a/ratio)(1 − cos ψ); (offset m, rate m/s)."""
     travel, v_ref = reference_travel(t, speed_m_s), reference_speed(t, speed_m_s)
-    if "drive_ripple" in effects:
-        theta = 2.0 * jnp.pi * travel / (teeth * pitch_m)
-        rate = 2.0 * jnp.pi * v_ref / (teeth * pitch_m)
-        amp = teeth * pitch_m / (2.0 * jnp.pi) * e.ripple_amplitude / e.ripple_ratio
-        o, s = _ripple(e.ripple_ratio * theta, e.ripple_ratio * rate, amp)
-        offset, speed = offset + o, speed + s
-    if "fixed_ripple" in effects:
-        w = 2.0 * jnp.pi * e.fixed_ripple_hz
-        o, s = _ripple(w * t, w, e.fixed_ripple_amplitude * speed_m_s / w)
-        offset, speed = offset + o, speed + s
-    if "pitch_pattern" in effects:
-        c = e.pitch_cavities
-        psi = 2.0 * jnp.pi * travel / (c * pitch_m)
-        offset = offset + e.pitch_deviation_m * c / (2.0 * jnp.pi) * jnp.sin(psi)
-        speed = speed + e.pitch_deviation_m * jnp.cos(psi) * v_ref / pitch_m
-    return offset, speed
+    theta = 2.0 * jnp.pi * travel / (teeth * pitch_m)
+    rate = 2.0 * jnp.pi * v_ref / (teeth * pitch_m)
+    amp = teeth * pitch_m / (2.0 * jnp.pi) * e.ripple_amplitude / e.ripple_ratio
+    return _ripple(e.ripple_ratio * theta, e.ripple_ratio * rate, amp)
+
+
+def fixed_ripple_motion(e: EffectParams, t, speed_m_s, pitch_m, teeth):
+    """``fixed_ripple``: ψ = 2π·f·t, amplitude a·v_n/(2πf); (offset m, rate m/s)."""
+    w = 2.0 * jnp.pi * e.fixed_ripple_hz
+    return _ripple(w * t, w, e.fixed_ripple_amplitude * speed_m_s / w)
+
+
+def pitch_motion(e: EffectParams, t, speed_m_s, pitch_m, teeth):
+    """``pitch_pattern``: the engaged link's pitch error δ·cos(2πk/c) accumulates to
+    δ·(c/2π)·sin(2π·X_ref/(c·p)) (smoothed over the engagement); (offset m, rate m/s)."""
+    travel, v_ref = reference_travel(t, speed_m_s), reference_speed(t, speed_m_s)
+    c = e.pitch_cavities
+    psi = 2.0 * jnp.pi * travel / (c * pitch_m)
+    return (e.pitch_deviation_m * c / (2.0 * jnp.pi) * jnp.sin(psi),
+            e.pitch_deviation_m * jnp.cos(psi) * v_ref / pitch_m)
 
 
 def impact_force(e: EffectParams, t, speed_m_s, pitch_m):
@@ -126,3 +171,124 @@ def impact_force(e: EffectParams, t, speed_m_s, pitch_m):
 def stribeck_rise(e: EffectParams, speed_m_s):
     """``stribeck``: the friction coefficient's rise dμ·exp(−(v/v_s)²) at link speed v (m/s)."""
     return e.stribeck_dmu * jnp.exp(-jnp.square(speed_m_s / e.stribeck_v_s_m_s))
+
+
+def _maxwell2_arm(f_arm, strain_old, strain_new, dt_s, e: EffectParams):
+    return maxwell_arm_step(f_arm, strain_old, strain_new, dt_s, e.maxwell2_k_N_per_m, e.maxwell2_d_Ns_per_m)
+
+
+def _stiffening_k1(strain, e: EffectParams):
+    return stiffening_k1(strain, e.stiffening_p6_N_per_m2)
+
+
+REGISTRY: dict[str, Effect] = {}
+"""Every effect by name, in catalog order (the order of rankings on ties)."""
+
+
+def register(effect: Effect) -> Effect:
+    """Add an effect to :data:`REGISTRY` (and to the tables read from it); returns it."""
+    if effect.name in REGISTRY:
+        raise ValueError(f"effect {effect.name!r} is registered already")
+    REGISTRY[effect.name] = effect
+    _refresh_tables()
+    return effect
+
+
+def unregister(name: str) -> None:
+    """Remove an effect (for tests that register a toy effect)."""
+    del REGISTRY[name]
+    _refresh_tables()
+
+
+CATALOG: tuple[str, ...] = ()
+"""The effects the loop closing (``jaxchain close-loop``) considers."""
+
+ALL_EFFECTS: tuple[str, ...] = ()
+"""Every registered effect."""
+
+MATERIAL_EFFECTS: tuple[str, ...] = ()
+"""Effects of the element law: seen in hysteresis tests as well as in runs."""
+
+EFFECT_FIELDS: dict[str, tuple[str, ...]] = {}
+"""The parameters (fields of :class:`EffectParams`) of each effect."""
+
+EFFECT_SCALE: dict[str, float] = {}
+"""Natural magnitude of each effect parameter (SI), the step scale of fits."""
+
+
+def _refresh_tables() -> None:
+    """Rebuild the tables: the dicts in place, the tuples anew (code that must see an effect
+    registered after it was imported reads ``effects.CATALOG`` or :data:`REGISTRY`)."""
+    global CATALOG, ALL_EFFECTS, MATERIAL_EFFECTS
+    CATALOG = tuple(n for n, e in REGISTRY.items() if e.in_catalog)
+    ALL_EFFECTS = CATALOG + tuple(n for n, e in REGISTRY.items() if not e.in_catalog)
+    MATERIAL_EFFECTS = tuple(n for n, e in REGISTRY.items() if e.where == "material")
+    EFFECT_FIELDS.clear()
+    EFFECT_FIELDS.update({n: e.fields for n, e in REGISTRY.items()})
+    EFFECT_SCALE.clear()
+    EFFECT_SCALE.update({p.field: p.scale for e in REGISTRY.values() for p in e.parameters})
+
+
+def effects_where(effects, where: str) -> tuple[Effect, ...]:
+    """The switched-on effects that enter at ``where``, in registry order."""
+    return tuple(e for n, e in REGISTRY.items() if n in effects and e.where == where)
+
+
+def check_effects(effects) -> frozenset[str]:
+    """The static set of switched-on effects, checked against the registry."""
+    names = frozenset(effects)
+    unknown = names - set(REGISTRY)
+    if unknown:
+        raise ValueError(f"unknown effect(s) {sorted(unknown)}; the catalog has {list(ALL_EFFECTS)}")
+    return names
+
+
+def drive_motion(effects: frozenset[str], e: EffectParams, t, speed_m_s, pitch_m, teeth):
+    """Extra offset (m) and speed (m/s) of the sprocket's tooth position: the sum of the
+    switched-on drive effects' terms (:func:`ripple_motion`, :func:`pitch_motion`,
+    :func:`fixed_ripple_motion`); each offset's rate is its exact time derivative."""
+    offset = speed = 0.0
+    for effect in effects_where(effects, "drive"):
+        o, s = effect.chain_term(e, t, speed_m_s, pitch_m, teeth)
+        offset, speed = offset + o, speed + s
+    return offset, speed
+
+
+for _effect in (
+    Effect("maxwell2", "material", (Parameter("maxwell2_k_N_per_m", "N/m", 1.0e5, 0.0),
+                                    Parameter("maxwell2_d_Ns_per_m", "N·s/m", 1.0e7, 0.0)),
+           chain_term=maxwell_arm_step, tensile=TensileTerm(arm_step=_maxwell2_arm),
+           signature="the residual depends on the rate and drifts from cycle to cycle, or its loading–unloading "
+                     "asymmetry changes with the rate (a second, slower or faster relaxation time)",
+           fitted=("maxwell2_k_N_per_m", "maxwell2_d_Ns_per_m")),
+    Effect("stiffening", "material", (Parameter("stiffening_p6_N_per_m2", "N/m²", 1.0e8),),
+           chain_term=stiffening_k1, tensile=TensileTerm(k1_extra=_stiffening_k1),
+           signature="the residual grows with the force level (convex force–deformation curve), with the same "
+                     "sign at all rates, and does not drift from cycle to cycle",
+           fitted=("stiffening_p6_N_per_m2",)),
+    Effect("drive_ripple", "drive", (Parameter("ripple_amplitude", "1", 1.0e-2), Parameter("ripple_ratio", "1", 1.0)),
+           chain_term=ripple_motion,
+           signature="a line locked to the sprocket rotation f_z/z at an order that is no multiple of the teeth "
+                     "(a gear stage turning at that ratio), seen at several speeds",
+           fitted=("ripple_amplitude",), held=("ripple_ratio",), starts=((0.001,), (0.003,), (0.01,), (0.03,))),
+    Effect("pitch_pattern", "drive", (Parameter("pitch_deviation_m", "m", 1.0e-4),
+                                      Parameter("pitch_cavities", "1", 1.0, 2.0, 8.0)),
+           chain_term=pitch_motion,
+           signature="a line locked to the meshing frequency at a fraction k/c (c = 2…8 links per mold pattern), "
+                     "seen at several speeds",
+           fitted=("pitch_deviation_m",), held=("pitch_cavities",),
+           starts=((1e-5,), (3e-5,), (1e-4,), (3e-4,))),
+    Effect("meshing_impact", "force", (Parameter("impact_N_s_per_m_s", "N·s/(m/s)", 1.0),),
+           chain_term=impact_force,
+           signature="the integer meshing harmonics 2·f_z, 3·f_z, … above the model, more so at higher speed",
+           fitted=("impact_N_s_per_m_s",), starts=((0.3,), (1.0,), (3.0,), (10.0,), (30.0,))),
+    Effect("stribeck", "friction", (Parameter("stribeck_dmu", "1", 0.05), Parameter("stribeck_v_s_m_s", "m/s", 0.02)),
+           chain_term=stribeck_rise,
+           signature="the slow runs (≤ 0.08 m/s) of a steady-sliding rail vibrate broadband above the model "
+                     "(stick–slip from a falling friction at low speed)",
+           fitted=("stribeck_dmu", "stribeck_v_s_m_s"), starts=((0.1, 0.05),), slow_runs=True, span=(0.2, 0.09)),
+    Effect("fixed_ripple", "drive", (Parameter("fixed_ripple_amplitude", "1", 1.0e-2),
+                                     Parameter("fixed_ripple_hz", "Hz", 1.0)),
+           chain_term=fixed_ripple_motion, in_catalog=False),
+):
+    register(_effect)

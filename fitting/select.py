@@ -1,0 +1,72 @@
+"""One model-selection rule for adding an effect, in the material phase and the close loop alike.
+
+A candidate effect is fitted on top of the current model; it is accepted when
+the **BIC gain** G = BIC(without) − BIC(with) exceeds ``min_bic_gain`` (one
+sign convention everywhere: a positive gain is evidence for the effect) *and*
+the error (the hysteresis RMSE, the spectral error of the runs) falls by at
+least the fraction ``min_error_drop``.  The second condition is needed
+because BIC assumes white residuals, which neither fit has: the displacement
+noise reaches the tensile model through the fitted crosshead ramps, and
+neighbouring Welch bins are correlated, so any extra parameter absorbs a
+little.  Of the candidates of a round that pass, the one with the largest
+gain is added.
+
+BIC = n·ln(RSS/n) + k·ln n with n the number of independent observations
+(all samples of the tensile tests; half the weighted bins of the spectra,
+whose Hann-windowed neighbours are correlated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import TypeVar
+
+T = TypeVar("T")
+
+
+def bic(rss: float, n: float, k: int) -> float:
+    """n·ln(RSS/n) + k·ln n (RSS floored at 1e-300)."""
+    return n * math.log(max(rss, 1e-300) / n) + k * math.log(n)
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectionRule:
+    """The thresholds of :func:`SelectionRule.reasons`.
+
+    Attributes:
+        min_bic_gain: the BIC gain must exceed this (10: "very strong" evidence on Kass and Raftery's scale).
+        min_error_drop: the error must fall by at least this fraction of its value without the effect.
+    """
+
+    min_bic_gain: float = 10.0
+    min_error_drop: float = 0.02
+
+    def reasons(self, bic_gain: float, error_before: float, error_after: float) -> list[str]:
+        """Why a candidate is not accepted, in words (empty: accepted)."""
+        drop = 1.0 - error_after / error_before
+        out = []
+        if not bic_gain > self.min_bic_gain:
+            out.append(f"BIC gain {bic_gain:.1f} is not above {self.min_bic_gain:g}")
+        if not drop >= self.min_error_drop:
+            out.append(f"the error falls by {drop:.2%}, less than {self.min_error_drop:.0%}")
+        return out
+
+    def accepts(self, bic_gain: float, error_before: float, error_after: float) -> bool:
+        """Whether the candidate passes both thresholds."""
+        return not self.reasons(bic_gain, error_before, error_after)
+
+
+MATERIAL_RULE = SelectionRule(min_bic_gain=10.0, min_error_drop=0.02)
+"""The material phase: the hysteresis RMSE must fall by 2 % (the control without an effect reaches a
+BIC gain of 41–50 with an RMSE drop of 0.8–0.9 %, tests/test_material_effects.py)."""
+
+RUN_RULE = SelectionRule(min_bic_gain=10.0, min_error_drop=0.05)
+"""The run-side effects of the close loop: the spectral error of the fitted runs must fall by 5 %."""
+
+
+def best_accepted(candidates: Sequence[T], passes: Callable[[T], bool], gain: Callable[[T], float]) -> T | None:
+    """The candidate with the largest gain among those that pass (the first on ties), or None."""
+    passing = [c for c in candidates if passes(c)]
+    return max(passing, key=gain) if passing else None
