@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--full", action="store_true", help="virtual rig made with the full 540-link model")
     args = ap.parse_args()
 
-    from jaxchain.bench import ensure_host_devices
+    from jaxchain.devices import ensure_host_devices
 
     ensure_host_devices()
     from fitting.close_loop import CloseLoopConfig, close_loop

@@ -8,7 +8,7 @@ from .friction import fit_friction as fit_friction
 from .hysteresis import HysteresisFit as HysteresisFit
 from .hysteresis import fit_hysteresis as fit_hysteresis
 from .hysteresis_data import load_hysteresis as load_hysteresis
-from .material_effects import diagnose_material as diagnose_material
+from .material import diagnose_material as diagnose_material
 from .tensile import virtual_tensile_test as virtual_tensile_test
 
 __all__ = ["CloseLoopConfig", "FrictionFit", "HysteresisFit", "close_loop", "diagnose_material", "fit_friction",

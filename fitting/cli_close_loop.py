@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -27,14 +28,18 @@ def register(sub) -> None:
     p.add_argument("--max-effects", type=int, default=d.max_effects, help="effects added at most")
     p.add_argument("--line-strength", type=float, default=d.line_strength_db,
                    help="dB above the model for a residual line to count")
+    p.add_argument("--restart", action="store_true",
+                   help="discard the saved states in OUT and start over (a state of other inputs or settings "
+                        "is refused otherwise)")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from jaxchain.bench import ensure_host_devices
+    from jaxchain.devices import ensure_host_devices
 
     ensure_host_devices()  # one JAX CPU device per core, before JAX starts its backend
     from jaxchain.params import load_params
+    from jaxchain.resume import StaleStateError
     from jaxchain.rig import load_dataset
     from jaxchain.simulate import cached_model
 
@@ -49,11 +54,15 @@ def _run(args: argparse.Namespace) -> int:
                               line_strength_db=args.line_strength)
     args.out.mkdir(parents=True, exist_ok=True)
     state = args.out / ".close_loop_state.json"
-    if state.exists():
+    if state.exists() and not args.restart:
         print(f"resuming from {state}")
     t0 = time.perf_counter()
-    report = close_loop(ds, cached_model(ds.rig, cfg.segment_links), pset, cfg, state_dir=args.out,
-                        log=lambda m: print(m, flush=True))
+    try:
+        report = close_loop(ds, cached_model(ds.rig, cfg.segment_links), pset, cfg, state_dir=args.out,
+                            restart=args.restart, log=lambda m: print(m, flush=True))
+    except StaleStateError as exc:
+        print(f"jaxchain close-loop: error: {exc}", file=sys.stderr)
+        return 2
     js, md = write_report(report, args.out)
     for f in args.out.glob(".*_state.json"):  # a finished run needs no resume state
         f.unlink()

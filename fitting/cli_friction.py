@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
@@ -39,15 +40,19 @@ def register(sub) -> None:
                    help="gradient fit on the runs at this speed and above, m/s (errors reported for all)")
     p.add_argument("--iterations", type=int, default=5, help="Levenberg–Marquardt iterations")
     p.add_argument("--prior-weight", type=float, default=0.0, help="weight of friction.csv as a prior")
+    p.add_argument("--restart", action="store_true",
+                   help="discard the saved states in OUT and start over (a state of other inputs or settings "
+                        "is refused otherwise)")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from jaxchain.bench import ensure_host_devices
+    from jaxchain.devices import ensure_host_devices
 
     ensure_host_devices()  # one JAX CPU device per core, before JAX starts its backend
     from jaxchain.io import save_figure_atomic, write_json_atomic
     from jaxchain.params import load_params
+    from jaxchain.resume import StaleStateError
     from jaxchain.rig import load_dataset
     from jaxchain.simulate import cached_model
 
@@ -58,9 +63,14 @@ def _run(args: argparse.Namespace) -> int:
     material = material_from_hysteresis_fit(args.hysteresis_fit) if args.hysteresis_fit else pset.material
     model = cached_model(ds.rig, args.segment_links)
     args.out.mkdir(parents=True, exist_ok=True)
-    fit = fit_friction(ds, material, pset.drive, model, rails=args.rails, run_in_s=args.run_in, starts=args.starts,
-                       descents=args.descents, iterations=args.iterations, fit_speed_from_m_s=args.fit_speed_from,
-                       prior_weight=args.prior_weight, state_dir=args.out)
+    try:
+        fit = fit_friction(ds, material, pset.drive, model, rails=args.rails, run_in_s=args.run_in,
+                           starts=args.starts, descents=args.descents, iterations=args.iterations,
+                           fit_speed_from_m_s=args.fit_speed_from, prior_weight=args.prior_weight,
+                           state_dir=args.out, restart=args.restart)
+    except StaleStateError as exc:
+        print(f"jaxchain fit-friction: error: {exc}", file=sys.stderr)
+        return 2
     write_json_atomic(fit.to_json(), args.out / "friction_fit.json")
     fig_s, fig_m = friction_figures(fit, ds)
     save_figure_atomic(fig_s, args.out / "friction_spectra.png")

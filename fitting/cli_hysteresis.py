@@ -41,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                              f"saved in OUT/{STATE_FOLDER}/ at once, so the same command after a kill computes "
                              "only the missing batches and gives the same result; the folder is removed when the "
                              "fit's files are written")
+    parser.add_argument("--restart", action="store_true",
+                        help=f"discard the saved state in OUT/{STATE_FOLDER}/ and start over (a state of other data "
+                             "or settings is refused otherwise)")
     parser.set_defaults(func=run)
     return parser
 
@@ -56,11 +59,11 @@ def run(args: argparse.Namespace) -> int:
                          f"{args.batch_starts}")
     data = load_hysteresis(args.dataset)
     state = args.out / STATE_FOLDER
-    if state.is_dir():
+    if state.is_dir() and not args.restart:
         print(f"resuming from {state} ({len(list(state.glob('batch_*.npz')))} batch(es) of starts saved)")
     try:
         fit = fit_hysteresis(data, starts=args.starts, spread=args.spread, smoothing=args.smoothing, seed=args.seed,
-                             batch_starts=args.batch_starts, checkpoint=state,
+                             batch_starts=args.batch_starts, checkpoint=state, restart=args.restart,
                              progress=lambda i, n: print(f"batch {i}/{n} of starts done", flush=True))
     except RuntimeError as exc:
         print(f"jaxchain fit-hysteresis: error: {exc}")

@@ -6,7 +6,7 @@ so an interrupted run resumes where it stopped):
 1. **Material.** With hysteresis tests: the base fit of p1–p5, its residual
    analysed, material effects of the catalog (``maxwell2``, ``stiffening``)
    added where a penalised criterion accepts them
-   (:func:`fitting.material_effects.diagnose_material`).
+   (:func:`fitting.material.diagnose_material`).
 2. **Friction.** Each rail's μ0, G, H fitted to the runs' spectra with the
    material of phase 1 (:func:`fitting.friction.fit_friction`), or taken from
    friction.csv (``fit_friction=False``).
@@ -18,7 +18,9 @@ so an interrupted run resumes where it stopped):
    Levenberg–Marquardt through the simulator, from several starts simulated
    at once; the order-type parameter (gear ratio, cavities) is read off the
    line and held. An effect is added only if it lowers the BIC by more than
-   ``min_bic_gain`` *and* the spectral error of the runs by ``min_error_drop``;
+   ``selection.min_bic_gain`` *and* the spectral error of the runs by
+   ``selection.min_error_drop`` (:data:`fitting.select.RUN_RULE`, the material phase's rule with
+   its own thresholds);
    then the lines are found again from the extended model and the next effect
    is sought (effects one after another).
 5. **Report.** The spectral error before and after, the effects with their
@@ -33,14 +35,14 @@ weighted bins (Hann-windowed Welch bins are correlated with their neighbours).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchain.effects import CATALOG
+from jaxchain import effects as effect_registry
+from jaxchain.effects import REGISTRY
 from jaxchain.io import save_figure_atomic
 from jaxchain.model import ChainModel
 from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams, field_floats
@@ -58,21 +60,12 @@ from .friction import (
     grid_search,
     prepare_rail,
 )
+from .select import RUN_RULE, SelectionRule, best_accepted, bic
 from .run_residuals import LineGroup, find_lines, group_lines, residual_db
 from .spectra import spectral_residuals
 
-SIGNATURES = {
-    "drive_ripple": "a line locked to the sprocket rotation f_z/z at an order that is no multiple of the teeth "
-                    "(a gear stage turning at that ratio), seen at several speeds",
-    "pitch_pattern": "a line locked to the meshing frequency at a fraction k/c (c = 2…8 links per mold pattern), "
-                     "seen at several speeds",
-    "meshing_impact": "the integer meshing harmonics 2·f_z, 3·f_z, … above the model, more so at higher speed",
-    "stribeck": "the slow runs (≤ 0.08 m/s) of a steady-sliding rail vibrate broadband above the model (stick–slip "
-                "from a falling friction at low speed)",
-    "maxwell2": "hysteresis residual that depends on rate and drifts from cycle to cycle (seen by the material phase)",
-    "stiffening": "hysteresis residual growing with force level, same sign at all rates (material phase)",
-}
-"""The residual signature that points to each catalog effect."""
+SIGNATURES = {name: effect.signature for name, effect in REGISTRY.items() if effect.in_catalog}
+"""The residual signature that points to each catalog effect (:data:`jaxchain.effects.REGISTRY`)."""
 
 LOW_SPEED_M_S = 0.08
 """Runs at or below this speed are the stribeck signature's evidence."""
@@ -115,9 +108,17 @@ class CloseLoopConfig:
     candidates_per_round: int = 2
     max_effects: int = 4
     line_strength_db: float = 10.0
-    min_bic_gain: float = 10.0
-    min_error_drop: float = 0.05
+    selection: SelectionRule = RUN_RULE
     fit_speed_from_m_s: float = 0.15
+
+
+def candidate_of(name: str, held: dict, evidence: str, score: float) -> Candidate:
+    """A candidate of a registered effect: its fitted parameters, starts and fit kind from
+    :data:`jaxchain.effects.REGISTRY`, ``held`` read off the residual."""
+    e = REGISTRY[name]
+    if set(held) != set(e.held):
+        raise ValueError(f"{name} holds {list(e.held)} read off the residual, got {sorted(held)}")
+    return Candidate(name, e.fitted, held, np.array(e.starts, float), evidence, score, e.slow_runs, e.span)
 
 
 def _order_is_multiple(order: float, step: float, tolerance: float) -> bool:
@@ -149,34 +150,29 @@ def candidates_from_residual(groups: list[LineGroup], runs: dict, low_speed_exce
         score = g.strength_db * len(g.lines)
         tol = max(0.01, 1.5 * resolution_hz / g.frequency_hz)
         if g.family == "sprocket" and not all(_order_is_multiple(g.order, z, tol) for z in teeth):
-            offer(Candidate("drive_ripple", ("ripple_amplitude",), {"ripple_ratio": g.order},
-                            np.array([[a] for a in (0.001, 0.003, 0.01, 0.03)]), g.describe(), score))
+            offer(candidate_of("drive_ripple", {"ripple_ratio": g.order}, g.describe(), score))
         elif g.family == "meshing":
             if _order_is_multiple(g.order, 1.0, tol):
                 continue  # the integer harmonics: judged together below
             for c in range(2, 9):
                 if _order_is_multiple(g.order, 1.0 / c, tol):
-                    offer(Candidate("pitch_pattern", ("pitch_deviation_m",), {"pitch_cavities": float(c)},
-                                    np.array([[a] for a in (1e-5, 3e-5, 1e-4, 3e-4)]), g.describe(), score))
+                    offer(candidate_of("pitch_pattern", {"pitch_cavities": float(c)}, g.describe(), score))
                     break
     raised = {rid: e for rid, e in harmonic_excess_db.items() if e > min_strength_db / 2}
     if len(raised) >= 2:
         evidence = ("the integer meshing harmonics stand above the model (median over 2·f_z, 3·f_z, …): "
                     + ", ".join(f"{r} +{e:.1f} dB" for r, e in raised.items()))
-        offer(Candidate("meshing_impact", ("impact_N_s_per_m_s",), {},
-                        np.array([[a] for a in (0.3, 1.0, 3.0, 10.0, 30.0)]), evidence, sum(raised.values()) * 3))
+        offer(candidate_of("meshing_impact", {}, evidence, sum(raised.values()) * 3))
     slow = {rid: e for rid, e in low_speed_excess_db.items() if e > 3.0}
     if len(slow) >= 2:
         evidence = "slow runs above the model, broadband: " + ", ".join(f"{r} +{e:.1f} dB" for r, e in slow.items())
-        offer(Candidate("stribeck", ("stribeck_dmu", "stribeck_v_s_m_s"), {}, np.array([[0.1, 0.05]]), evidence,
-                        sum(slow.values()) * 3, slow_runs=True, span=(0.2, 0.09)))
+        offer(candidate_of("stribeck", {}, evidence, sum(slow.values()) * 3))
     return sorted(out.values(), key=lambda c: -c.score)
 
 
-def bic(rss: float, n_bins: int, k: int) -> float:
-    """n_eff·ln(RSS/n_eff) + k·ln(n_eff), n_eff = n_bins/2 (see the module docstring)."""
-    n = max(n_bins / 2.0, 1.0)
-    return n * math.log(max(rss, 1e-300) / n) + k * math.log(n)
+def spectral_bic(rss: float, n_bins: int, k: int) -> float:
+    """:func:`fitting.select.bic` with n_eff = n_bins/2 (see the module docstring)."""
+    return bic(rss, max(n_bins / 2.0, 1.0), k)
 
 
 @dataclasses.dataclass
@@ -273,7 +269,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         if mat is None:
             log("phase 1: material — hysteresis fit and residual analysis")
             from .hysteresis_data import load_hysteresis
-            from .material_effects import diagnose_material
+            from .material import diagnose_material
 
             diag = diagnose_material(load_hysteresis(dataset.path), progress=progress, restart=restart,
                                      state_file=None if state_dir is None else state_dir / ".material_state.json")
@@ -356,7 +352,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             runs = {r.run_id: r for r in dataset.runs}
             resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
             cands = [c for c in candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db,
-                                                         resolution) if c.name not in tried and c.name in CATALOG]
+                                                         resolution) if c.name not in tried and c.name in effect_registry.CATALOG]
             if not cands:
                 break
             rnd = {"first": len(decisions), "candidates": [_candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
@@ -369,8 +365,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             state["decisions"] = (decisions)
         # keep only the best accepted effect of this round; the others are tried again from the extended model
         this_round = decisions[rnd["first"]:]
+        best = best_accepted(this_round, lambda d: d["accepted"], lambda d: d["criterion_gain"])
         accepted = [d for d in this_round if d["accepted"]]
-        best = max(accepted, key=lambda d: d["criterion_gain"]) if accepted else None
         for d in accepted:
             if d is not best:
                 d["accepted"], d["deferred"] = False, True
@@ -431,25 +427,12 @@ def _record_decisions(report: dict, decisions: list[dict]) -> None:
 
 
 def _material_json(diag) -> dict:
-    """What the close loop keeps of a :class:`fitting.material_effects.MaterialDiagnosis` (JSON-able)."""
-    floats = lambda obj: {f.name: float(getattr(obj, f.name)) for f in dataclasses.fields(obj)}  # noqa: E731
-    keep = ("name", "params", "evidence", "criterion_gain", "accepted")
-    return {"material_SI": floats(diag.params), "enabled": list(diag.effects),
-            "effect_params_SI": floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
+    """What the close loop keeps of a :class:`fitting.material.MaterialDiagnosis` (JSON-able)."""
+    return {"material_SI": field_floats(diag.params), "enabled": list(diag.effects),
+            "effect_params_SI": field_floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
             "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
-            "decisions": [{k: d[k] for k in keep} | {"params": _prefixed(d["name"], d["params"])}
-                          for d in diag.decisions]}
-
-
-def _prefixed(effect: str, params: dict) -> dict:
-    """The material phase's parameter names as EffectParams fields: k_N_per_m → maxwell2_k_N_per_m."""
-    flat = {}
-    for k, v in params.items():
-        if isinstance(v, dict):  # {effect: {name: value}}
-            flat |= _prefixed(k, v)
-        else:
-            flat[k if k.startswith(effect) else f"{effect}_{k}"] = float(v)
-    return flat
+            "decisions": [{"name": d.name, "params": d.params, "evidence": d.evidence,
+                           "criterion_gain": d.criterion_gain, "accepted": d.accepted} for d in diag.decisions]}
 
 
 def _effect_fields(effects) -> list[str]:
@@ -495,12 +478,13 @@ def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg
     # one parameter set for all rails: the rail with most runs decides (effects are of the drive and chain)
     rail = max(fitted, key=lambda r: len(data[r].runs))
     values = dict(zip(cand.unknowns, (float(x) for x in fitted[rail]))) | cand.held
-    gain = bic(rss0, n_bins, 0) - bic(rss1, n_bins, len(cand.unknowns))
+    gain = spectral_bic(rss0, n_bins, 0) - spectral_bic(rss1, n_bins, len(cand.unknowns))
     e0, e1 = float(np.sqrt(np.mean(np.square(err0)))), float(np.sqrt(np.mean(np.square(err1))))
-    accepted = gain > cfg.min_bic_gain and e1 < (1.0 - cfg.min_error_drop) * e0
+    rule = cfg.selection
+    accepted = rule.accepts(gain, e0, e1)
     verdict = "added" if accepted else "not added"
     evidence = (f"{cand.evidence}; fitted: spectral error of the fitted runs {e0:.2f} → {e1:.2f} dB, "
-                f"BIC gain {gain:.1f} (threshold {cfg.min_bic_gain:g}, and ≥ {100 * cfg.min_error_drop:g} % "
+                f"BIC gain {gain:.1f} (threshold {rule.min_bic_gain:g}, and ≥ {100 * rule.min_error_drop:g} % "
                 f"lower error) — {verdict}")
     return {"name": cand.name, "params": _with_units(values), "params_SI": values, "evidence": evidence,
             "criterion_gain": float(gain), "accepted": bool(accepted), "error_before_db": e0, "error_after_db": e1}

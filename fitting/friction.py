@@ -165,7 +165,7 @@ class ModelSpec:
         value = {n: jnp.repeat(theta[:, k], B) for k, n in enumerate(self.names)}
         fr = [value.get(n, full(v)) for n, v in zip(FRICTION_NAMES, self.friction)]
         fx = {f.name: value.get(f.name, full(getattr(self.effect_params, f.name)))
-              for f in dataclasses.fields(EffectParams)}
+              for f in dataclasses.fields(self.effect_params)}
         return ModelParams(
             material=jax.tree_util.tree_map(full, self.material),
             friction=FrictionParams(*fr),
@@ -173,7 +173,7 @@ class ModelSpec:
             run=RunConditions(rep([r.speed_m_s for r in runs]), rep([r.load_kg for r in runs]),
                               rep([float(r.teeth) for r in runs])),
             stiffness_scale=full(1.0),
-            effects=EffectParams(**fx),
+            effects=type(self.effect_params)(**fx),
         )
 
 

@@ -18,10 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,13 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy.stats import qmc
 
-from jaxchain.io import save_figure_atomic, write_json_atomic
+from jaxchain.devices import spread_over_devices
+from jaxchain.io import save_figure_atomic, write_json_atomic, write_npz_atomic
 from jaxchain.params import ZenerParams
+from jaxchain.resume import Fingerprint, ResumeState
 
 from ._lm import gauss_newton_covariance, lm_scan, sum_of_squares
 from .hysteresis_data import HysteresisData, load_hysteresis
@@ -343,93 +340,45 @@ class HysteresisFit:
 
     def figure(self) -> Figure:
         """Measured and fitted loops, force over displacement, one panel per test,
-        the residual over time beneath each.  A new Agg figure, not shown."""
-        tests = self.problem.data.tests
-        cols = math.ceil(math.sqrt(len(tests)))
-        rows = math.ceil(len(tests) / cols)
-        fig = Figure(figsize=(4.2 * cols, 4.2 * rows), layout="constrained")
-        FigureCanvasAgg(fig)
-        grid = fig.add_gridspec(2 * rows, cols, height_ratios=[3, 1] * rows)
-        for k, (test, drive, fitted) in enumerate(zip(tests, self.problem.drive_displacement_m, self.fitted_force_N)):
-            row, col = divmod(k, cols)
-            loop = fig.add_subplot(grid[2 * row, col])
-            loop.plot(test.displacement_m * 1e3, test.force_N, ".", ms=1.0, color="0.6", label="measured")
-            loop.plot(drive * 1e3, fitted, "-", lw=0.8, color="C0", label="fitted")
-            loop.set_title(f"{test.test_id}  RMSE {self.per_test_rmse_N[test.test_id]:.2f} N", fontsize=9)
-            loop.set_xlabel("displacement (mm)", fontsize=8)
-            loop.set_ylabel("force (N)", fontsize=8)
-            loop.tick_params(labelsize=7)
-            res = fig.add_subplot(grid[2 * row + 1, col])
-            res.plot(test.time_s, test.force_N - fitted, ".", ms=0.8, color="C3")
-            res.axhline(0.0, color="k", lw=0.5)
-            res.set_xlabel("time (s)", fontsize=8)
-            res.set_ylabel("measured − fitted (N)", fontsize=8)
-            res.tick_params(labelsize=7)
-            if k == 0:
-                loop.legend(fontsize=7, markerscale=6)
-        values = ", ".join(f"{n} = {e['value']:.4g} {e['unit']}" for n, e in self.paper_units().items())
-        fig.suptitle(f"Zener_M fit: {values}", fontsize=10)
-        return fig
+        the residual over time beneath each.  A new Agg figure, not shown
+        (:func:`fitting.hysteresis_figure.hysteresis_figure`)."""
+        from .hysteresis_figure import hysteresis_figure
+
+        return hysteresis_figure(self)
 
 
-def _spread_over_devices(theta0: np.ndarray) -> jax.Array:
-    """The starts (S, 5), split over all devices along S when S divides evenly
-    (e.g. two CPU devices, one per core, with ``JAX_NUM_CPU_DEVICES=2``)."""
-    devices = jax.devices()
-    if len(devices) == 1 or theta0.shape[0] % len(devices):
-        return jnp.asarray(theta0)
-    return jax.device_put(theta0, NamedSharding(Mesh(np.array(devices), ("starts",)), PartitionSpec("starts")))
-
-
-STATE_VERSION = 1
-"""Format of the checkpoint folder of :func:`fit_hysteresis` (``manifest.json`` + ``batch_NNNNN.npz``)."""
-
-
-def _state_digest(problem: HysteresisProblem, settings: dict) -> str:
-    """Identifies what a checkpoint holds: the data, its preparation, and every setting that changes the result."""
-    h = hashlib.sha256(json.dumps({"version": STATE_VERSION, **settings}, sort_keys=True).encode())
+def _problem_digest(problem: HysteresisProblem) -> str:
+    """SHA-256 of the prepared problem (reference, times, strains, forces, mask): what the fit's result depends on."""
+    h = hashlib.sha256()
     for a in (problem.reference_si, problem.time_s, problem.strain_m, problem.force_N, problem.mask):
         h.update(np.ascontiguousarray(a, np.float64).tobytes())
-    return h.hexdigest()[:16]
+    return h.hexdigest()
 
 
-def _write_npz_atomic(path: Path, **arrays) -> None:
-    """np.savez through a temporary file in the same folder and a rename: a batch file is whole or absent."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+_BATCH_KEYS = {"theta", "cost", "adam_mse", "r", "jac"}
 
 
-def _open_checkpoint(folder: Path, digest: str, settings: dict, batches: int) -> set[int]:
-    """The finished batches in ``folder`` (made if missing); a folder of another fit is refused."""
-    manifest = folder / "manifest.json"
-    if manifest.exists():
-        try:
-            held = json.loads(manifest.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise RuntimeError(f"{manifest}: unreadable checkpoint manifest ({exc}); remove {folder}") from None
-        if held.get("digest") != digest:
-            raise RuntimeError(f"{folder} holds the state of a different hysteresis fit (other data or settings); "
-                               f"remove it or choose another output folder")
-    else:
-        folder.mkdir(parents=True, exist_ok=True)
-        write_json_atomic({"digest": digest, "batches": batches, "settings": settings}, manifest)
+def _open_checkpoint(folder: Path, problem: HysteresisProblem, settings: dict, batches: int,
+                     restart: bool) -> tuple[ResumeState, set[int]]:
+    """The fit's resume state (``folder/state.json``) and its finished batches (``folder/batch_NNNNN.npz``).
+
+    A state of another fit (other data, preparation or settings) is refused, naming what differs.
+    """
+    fingerprint = dataclasses.replace(Fingerprint.of("fit-hysteresis", options=settings),
+                                      files={"hysteresis tests": _problem_digest(problem)})
+    if restart:
+        for f in folder.glob("batch_*.npz"):
+            f.unlink()
+    state = ResumeState(folder / "state.json", fingerprint, restart=restart)
     done = set()
-    for i in range(batches):
-        f = folder / f"batch_{i:05d}.npz"
-        if f.exists():
-            try:
-                with np.load(f) as z:
-                    if {"theta", "cost", "adam_mse", "r", "jac"} <= set(z.files):
-                        done.add(i)
-            except (OSError, ValueError):  # not a whole file: compute the batch again
-                pass
-    return done
+    for i in state.get("batches", []):
+        try:
+            with np.load(folder / f"batch_{i:05d}.npz") as z:
+                if _BATCH_KEYS <= set(z.files):
+                    done.add(i)
+        except (OSError, ValueError):  # gone or not a whole file: compute the batch again
+            pass
+    return state, done
 
 
 def fit_hysteresis(
@@ -446,6 +395,7 @@ def fit_hysteresis(
     batch_starts: int | None = None,
     checkpoint: str | Path | None = None,
     progress: Callable[[int, int], None] | None = None,
+    restart: bool = False,
 ) -> HysteresisFit:
     """Fit p1–p5 to all tests of a sample jointly.
 
@@ -465,10 +415,13 @@ def fit_hysteresis(
         batch_starts: run the starts this many at a time (default: all at
             once); the last batch is padded with copies of its last start.
         checkpoint: a folder for the fit's state: each finished batch is
-            saved there at once (atomically), and a fit started again with
-            the same data and settings computes only the batches that are
-            missing, with the same result as an uninterrupted fit.  A folder
-            holding another fit's state is refused (RuntimeError).
+            saved there at once (atomically) and recorded in a
+            :class:`jaxchain.resume.ResumeState` (``state.json``, fingerprinted by the prepared
+            data and every setting), and a fit started again with the same data and settings
+            computes only the batches that are missing, with the same result as an uninterrupted
+            fit.  A folder holding another fit's state is refused
+            (:class:`jaxchain.resume.StaleStateError`, naming what differs).
+        restart: discard the state in ``checkpoint`` and start over.
         progress: called as ``progress(batches_done, batches)`` after each batch.
 
     Returns:
@@ -484,7 +437,7 @@ def fit_hysteresis(
     settings = {"starts": starts, "smoothing": smoothing, "spread": spread, "adam_steps": adam_steps,
                 "lm_steps": lm_steps, "learning_rate": learning_rate, "seed": seed, "batch_starts": size}
     folder = None if checkpoint is None else Path(checkpoint)
-    done = _open_checkpoint(folder, _state_digest(problem, settings), settings, batches) if folder else set()
+    state, done = _open_checkpoint(folder, problem, settings, batches, restart) if folder else (None, set())
     stride = max(1, round(problem.time_s.shape[1] / ADAM_SAMPLES_PER_TEST))
     results: dict[int, dict[str, np.ndarray]] = {}
     compile_time = fit_time = fit_cpu = 0.0
@@ -498,7 +451,7 @@ def fit_hysteresis(
                 continue
             part = theta0[i * size:(i + 1) * size]
             padded = np.concatenate([part, np.repeat(part[-1:], size - len(part), axis=0)])
-            args = (_spread_over_devices(padded), jnp.float64(learning_rate), coarse, full)
+            args = (spread_over_devices(padded), jnp.float64(learning_rate), coarse, full)
             if solve is None:
                 tic = time.perf_counter()
                 solve = _solve.lower(*args, adam_steps=adam_steps, lm_steps=lm_steps).compile()
@@ -510,8 +463,9 @@ def fit_hysteresis(
             n = len(part)
             results[i] = {"theta": np.asarray(theta)[:n], "cost": np.asarray(cost)[:n],
                           "adam_mse": np.asarray(adam_mse)[:n], "r": np.asarray(r), "jac": np.asarray(jac)}
-            if folder is not None:
-                _write_npz_atomic(folder / f"batch_{i:05d}.npz", **results[i])
+            if folder is not None and state is not None:
+                write_npz_atomic(folder / f"batch_{i:05d}.npz", **results[i])
+                state["batches"] = sorted(set(state.get("batches", [])) | {i})
             if progress is not None:
                 progress(i + 1, batches)
     theta = np.concatenate([results[i]["theta"] for i in range(batches)])

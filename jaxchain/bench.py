@@ -35,33 +35,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .devices import ensure_host_devices  # the set-up lives in jaxchain.devices
+
 FULL_CASES = tuple((B, N) for N in (54, 540) for B in (1, 64, 1024, 4096))
 QUICK_CASES = ((1, 54), (1024, 54), (1024, 540))
 SPEEDS_M_S = (0.10, 0.30)
 LOADS_KG = (0.0, 60.0)
-
-
-def _host_device_flag() -> str:
-    return f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-
-
-def ensure_host_devices() -> bool:
-    """Ask XLA for one CPU device per core (XLA_FLAGS), if JAX's backend has not started yet.
-
-    Returns True when the flag is (now) in effect for this process's CPU backend.
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
-        return True
-    try:
-        from jax._src import xla_bridge
-
-        if xla_bridge.backends_are_initialized():
-            return False  # too late: the CPU backend exists already
-    except (ImportError, AttributeError):  # pragma: no cover - private API moved
-        pass
-    os.environ["XLA_FLAGS"] = (flags + " " + _host_device_flag()).strip()
-    return True
 
 
 @dataclasses.dataclass

@@ -68,19 +68,26 @@ def _simulate(args) -> int:
     return 0
 
 
+SUBCOMMAND_MODULES = ("jaxchain.sweep", "fitting.cli_hysteresis", "fitting.cli_friction", "fitting.cli_close_loop",
+                      "jaxchain.bench")
+"""Modules that add their own subcommands (each has ``register(subparsers)``)."""
+
+
 def _subcommand_registrars():
-    """Modules that add their own subcommands (each has ``register(subparsers)``)."""
+    """The modules of :data:`SUBCOMMAND_MODULES`, imported.
+
+    A module that is missing or fails to import is an error naming it (a
+    subcommand never goes silently missing); the cause is chained.
+    """
     import importlib
 
-    names = ["jaxchain.sweep", "fitting.cli_hysteresis", "fitting.cli_friction", "fitting.cli_close_loop",
-             "jaxchain.bench"]
     mods = []
-    for n in names:
+    for name in SUBCOMMAND_MODULES:
         try:
-            mods.append(importlib.import_module(n))
-        except ModuleNotFoundError as exc:
-            if exc.name != n:
-                raise
+            mods.append(importlib.import_module(name))
+        except Exception as exc:
+            raise ImportError(f"jaxchain: the subcommands of {name} could not be loaded ({type(exc).__name__}: "
+                              f"{exc}); the installation is incomplete or broken") from exc
     return mods
 
 

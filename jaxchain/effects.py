@@ -94,8 +94,9 @@ class Effect:
         tensile: its terms in the element law (material effects only).
         signature: the residual signature that points to it, in words.
         fitted: the parameters a fit moves; held: those read off a residual line and held.
-        starts: starting values of ``fitted``, one tuple per start (run-side effects, SI; the
-            material fits build theirs from the model the effect is added to).
+        starts: starting values, one tuple per start: of ``fitted`` in SI (run-side effects), or in
+            the material fit's units relative to the model the effect is added to
+            (:mod:`fitting.material.extended`).
         slow_runs: fitted on the slow runs' band statistics (stick–slip), derivative-free.
         span: the full width of that grid search per fitted parameter.
         in_catalog: considered by the loop closing (``jaxchain close-loop``).
@@ -260,12 +261,14 @@ for _effect in (
            chain_term=maxwell_arm_step, tensile=TensileTerm(arm_step=_maxwell2_arm),
            signature="the residual depends on the rate and drifts from cycle to cycle, or its loading–unloading "
                      "asymmetry changes with the rate (a second, slower or faster relaxation time)",
-           fitted=("maxwell2_k_N_per_m", "maxwell2_d_Ns_per_m")),
+           fitted=("maxwell2_k_N_per_m", "maxwell2_d_Ns_per_m"),
+           starts=tuple((0.5, 10.0**k) for k in range(-3, 4))),  # (k3/p1, τ3 s): one τ3 per decade, 1 ms … 1000 s
     Effect("stiffening", "material", (Parameter("stiffening_p6_N_per_m2", "N/m²", 1.0e8),),
            chain_term=stiffening_k1, tensile=TensileTerm(k1_extra=_stiffening_k1),
            signature="the residual grows with the force level (convex force–deformation curve), with the same "
                      "sign at all rates, and does not drift from cycle to cycle",
-           fitted=("stiffening_p6_N_per_m2",)),
+           fitted=("stiffening_p6_N_per_m2",),
+           starts=((0.0,), (0.05,), (0.1,), (0.2,), (0.4,), (0.7,), (1.0,))),  # p6 in units of p1/Δq_max
     Effect("drive_ripple", "drive", (Parameter("ripple_amplitude", "1", 1.0e-2), Parameter("ripple_ratio", "1", 1.0)),
            chain_term=ripple_motion,
            signature="a line locked to the sprocket rotation f_z/z at an order that is no multiple of the teeth "

@@ -7,6 +7,8 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 
 def _atomic(path: Path, write) -> None:
     path = Path(path)
@@ -29,6 +31,16 @@ def write_text_atomic(text: str, path: Path) -> None:
 def write_json_atomic(obj, path: Path) -> None:
     """Write JSON (indented) atomically."""
     write_text_atomic(json.dumps(obj, indent=2) + "\n", path)
+
+
+def write_npz_atomic(path: Path, **arrays) -> None:
+    """np.savez to ``path`` through a temporary file and a rename: the file is whole or absent."""
+
+    def write(tmp):
+        with open(tmp, "wb") as f:  # a file object: np.savez would append .npz to a name
+            np.savez(f, **arrays)
+
+    _atomic(path, write)
 
 
 def write_csv_atomic(df, path: Path) -> None:

@@ -12,7 +12,7 @@ from fitting.close_loop import CloseLoopConfig, close_loop
 from fitting.close_loop_report import report_json
 from fitting.friction import fit_friction
 from fitting.hysteresis_data import HysteresisData
-from fitting.material_effects import diagnose_material
+from fitting.material import diagnose_material
 from fitting.virtual_rig import run_id, write_virtual_dataset
 from jaxchain import FrictionParams, build_model, load_dataset, load_params
 from jaxchain.params import EffectParams, ParameterSet, ZenerParams
@@ -50,8 +50,8 @@ def material_case() -> dict:
             "maxwell2_si": [float(diag.effect_params.maxwell2_k_N_per_m),
                             float(diag.effect_params.maxwell2_d_Ns_per_m)],
             "final_rmse_N": diag.final_rmse_N, "baseline_rmse_N": diag.baseline_rmse_N,
-            "decisions": [{k: d[k] for k in ("name", "accepted", "delta_bic", "rmse_after_N")}
-                          for d in diag.decisions]}
+            "decisions": [{"name": d.name, "accepted": d.accepted, "delta_bic": -d.criterion_gain,
+                           "rmse_after_N": d.rmse_after_N} for d in diag.decisions]}
 
 
 def friction_case(folder: Path) -> dict:

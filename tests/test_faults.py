@@ -200,7 +200,7 @@ def test_fit_hysteresis_refuses_the_state_of_another_fit(tmp_path):
     data = _tensile_dataset(tmp_path / "ds")
     fit_hysteresis(data, starts=2, batch_starts=1, adam_steps=2, lm_steps=1, checkpoint=tmp_path / "state")
     assert len(list((tmp_path / "state").glob("batch_*.npz"))) == 2
-    with pytest.raises(RuntimeError, match="different hysteresis fit"):
+    with pytest.raises(RuntimeError, match="option seed 0 → 1"):
         fit_hysteresis(data, starts=2, batch_starts=1, adam_steps=2, lm_steps=1, seed=1, checkpoint=tmp_path / "state")
 
 

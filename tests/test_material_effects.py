@@ -17,11 +17,12 @@ import pytest
 
 from fitting import virtual_tensile_test
 from fitting.hysteresis_data import HysteresisData
-from fitting.material_effects import diagnose_material
+from fitting.material import diagnose_material
 from fitting.tensile import element_strain, force_history, sample_force
 from jaxchain.effects import MATERIAL_EFFECTS
 from jaxchain.material import zener_step
 from jaxchain.params import EffectParams, ZenerParams
+from jaxchain.resume import StaleStateError
 
 TRUTH = ZenerParams.from_paper_units(1200.0, 2500.0, 1000.0, 3.0, 1.5)
 LAYOUT = ((0.05e-3, 500.0, 0.05), (0.5e-3, 1000.0, 0.005), (5e-3, 500.0, 5e-4))  # rate m/s, f_max N, interval s
@@ -125,29 +126,32 @@ def test_diagnosis_finds_a_slow_second_arm_and_resumes(tmp_path):
     assert diag.baseline_rmse_N > 5 * diag.noise_N  # the effect is far above the noise …
     assert diag.final_rmse_N <= 1.2 * diag.noise_N, diag.summary()  # … and explained
     assert 0.9 < diag.noise_N < 1.1
-    accepted = [d for d in diag.decisions if d["accepted"]]
-    assert [d["name"] for d in accepted] == ["maxwell2"] and accepted[0]["criterion_gain"] > 10
-    assert set(accepted[0]["params"]) == {"k_N_per_m", "d_Ns_per_m", "tau_s"}
-    assert diag.decisions[0]["name"] == "maxwell2"  # ranked first (template gain) and fitted first
+    accepted = [d for d in diag.decisions if d.accepted]
+    assert [d.name for d in accepted] == ["maxwell2"] and accepted[0].criterion_gain > 10
+    assert set(accepted[0].params) == {"maxwell2_k_N_per_m", "maxwell2_d_Ns_per_m", "maxwell2_tau_s"}
+    assert diag.decisions[0].name == "maxwell2"  # ranked first (template gain) and fitted first
     assert diag.before.ranking()[0][0] == "maxwell2" and diag.before.statistics["drift_share"] > 0.3
     assert not diag.before.is_noise and diag.after.is_noise
     json.dumps(diag.to_json_dict())
     # the state file holds the base fit and every candidate fit; a rerun computes none of them again
-    saved = json.loads(state.read_text())
-    keys = {"+".join(e for e in MATERIAL_EFFECTS if e in {d["name"], *d["on_top_of"]}) for d in diag.decisions}
-    assert set(saved["fits"]) == keys | {"base"} and saved["base"] is not None
-    again = diagnose_material(data, progress=False, state_file=state)
-    assert set(again.resumed) == {"base_fit"} | set(saved["fits"])
+    saved = json.loads(state.read_text())["data"]
+    keys = {"+".join(e for e in MATERIAL_EFFECTS if e in {d.name, *d.on_top_of}) for d in diag.decisions}
+    fits = {k.removeprefix("fit:") for k in saved if k.startswith("fit:")}
+    assert fits == keys | {"base"} and saved["base"] is not None
+    again = diagnose_material(data, progress=False, state_file=state, base_starts=4)
+    assert set(again.resumed) == {"base_fit"} | fits
     assert again.effects == diag.effects and again.final_rmse_N == pytest.approx(diag.final_rmse_N, rel=1e-12)
     assert diag.figure() is not None and diag.analysis_figure("after") is not None
-    with pytest.raises(ValueError, match="other data"):
-        diagnose_material(HysteresisData(data.tests[:2], 3), progress=False, state_file=state)
+    with pytest.raises(StaleStateError, match="input hysteresis tests changed"):
+        diagnose_material(HysteresisData(data.tests[:2], 3), progress=False, state_file=state, base_starts=4)
+    with pytest.raises(StaleStateError, match="option lm_steps"):
+        diagnose_material(data, progress=False, state_file=state, base_starts=4, lm_steps=5)
 
 
 def test_diagnosis_finds_stiffening():
     diag = diagnose_material(_dataset(("stiffening",), STIFFENING), progress=False, base_starts=4)
     assert diag.effects == ("stiffening",), diag.summary()
-    assert diag.decisions[0]["name"] == "stiffening"
+    assert diag.decisions[0].name == "stiffening"
     assert _within(diag.effect_params.stiffening_p6_N_per_m2, STIFFENING.stiffening_p6_N_per_m2), diag.summary()
     assert diag.final_rmse_N <= 1.2 * diag.noise_N, diag.summary()
     assert diag.baseline_rmse_N > 1.5 * diag.noise_N
@@ -156,6 +160,6 @@ def test_diagnosis_finds_stiffening():
 def test_control_without_an_effect_adds_nothing():
     diag = diagnose_material(_dataset(), progress=False, base_starts=4)
     assert diag.effects == (), diag.summary()
-    assert diag.decisions and not any(d["accepted"] for d in diag.decisions)
-    assert all(d["criterion_gain"] < 10 or d["rmse_drop"] < 0.02 for d in diag.decisions)
+    assert diag.decisions and not any(d.accepted for d in diag.decisions)
+    assert all(d.criterion_gain < 10 or d.rmse_drop < 0.02 for d in diag.decisions)
     assert diag.before.is_noise and diag.final_rmse_N == diag.baseline_rmse_N
