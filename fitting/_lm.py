@@ -34,13 +34,14 @@ lineax to the dependencies for a 5–8 parameter normal-equation solve.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, MutableMapping
-from typing import Any
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
+
+from jaxchain.resume import ResumeState
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,7 +164,7 @@ class HostDescent:
     iterations: int
 
 
-def _save(state: MutableMapping[str, Any] | None, key: str, progress: dict) -> None:
+def _save(state: ResumeState | None, key: str, progress: dict) -> None:
     """Record the loop's progress (one assignment: a :class:`ResumeState` writes it atomically at once)."""
     if state is not None:
         state[key] = progress
@@ -171,7 +172,7 @@ def _save(state: MutableMapping[str, Any] | None, key: str, progress: dict) -> N
 
 def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], np.ndarray],
             starts: np.ndarray, *, iterations: int, descents: int = 1, rule: Damping = SPECTRAL,
-            state: MutableMapping[str, Any] | None = None, key: str = "lm", progress: bool = False,
+            state: ResumeState | None = None, key: str = "lm", progress: bool = False,
             label: str = "Levenberg–Marquardt") -> HostDescent:
     """Levenberg–Marquardt on the host from the ``descents`` best of the starts, saving every iteration.
 
@@ -219,10 +220,10 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
                            "iteration": iteration, "start_costs": saved["start_costs"], "stopped": stopped})
         bar.update(1)
     bar.close()
-    best = int(np.argmin(cost))
+    pick = int(np.argmin(cost))
     if jac is None:  # resumed after the last iteration
         jac = jacobian(theta)
-    return HostDescent(theta[best], float(cost[best]), jac[best], np.asarray(saved["start_costs"]), iteration)
+    return HostDescent(theta[pick], float(cost[pick]), jac[pick], np.asarray(saved["start_costs"]), iteration)
 
 
 def gauss_newton_covariance(jacobian: np.ndarray, rss: float, n_obs: int, active: np.ndarray | None = None):

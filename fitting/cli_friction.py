@@ -79,7 +79,8 @@ def _run(args: argparse.Namespace) -> int:
         save_figure_atomic(loss_landscape_figure(fit), args.out / "friction_loss.png")
     for rail, r in fit.rails.items():
         print(f"rail {rail}: μ0 = {r['mu0']:.4f} ± {r['std']['mu0']:.4f}, G = {r['G_s_per_m']:.4f} ± "
-              f"{r['std']['G_s_per_m']:.4f} s/m, H = {r['H_m_per_N']:.3g} m/N  ({r['method']}, {fit.seconds[rail]:.0f} s)")
+              f"{r['std']['G_s_per_m']:.4f} s/m, H = {r['H_m_per_N']:.3g} m/N  "
+              f"({r['method']}, {fit.seconds[rail]:.0f} s)")
     e = fit.spectral_error_db
     print(f"spectral error: {e['before']:.2f} dB with friction.csv, {e['after']:.2f} dB fitted; "
           f"wrote {args.out / 'friction_fit.json'}")

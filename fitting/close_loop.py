@@ -60,8 +60,8 @@ from .friction import (
     grid_search,
     prepare_rail,
 )
-from .select import RUN_RULE, SelectionRule, best_accepted, bic
 from .run_residuals import LineGroup, find_lines, group_lines, residual_db
+from .select import RUN_RULE, SelectionRule, best_accepted, bic
 from .spectra import spectral_residuals
 
 SIGNATURES = {name: effect.signature for name, effect in REGISTRY.items() if effect.in_catalog}
@@ -145,7 +145,7 @@ def candidates_from_residual(groups: list[LineGroup], runs: dict, low_speed_exce
 
     teeth = {runs[rid].teeth for g in groups for rid in g.run_ids}
     for g in groups:
-        if g.kind != "order" or len(g.lines) < 2 or g.strength_db < min_strength_db:
+        if g.kind != "order" or g.order is None or len(g.lines) < 2 or g.strength_db < min_strength_db:
             continue
         score = g.strength_db * len(g.lines)
         tol = max(0.01, 1.5 * resolution_hz / g.frequency_hz)
@@ -263,7 +263,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
 
     # 1. material
     t0 = time.perf_counter()
-    material, effect_params, effects = pset.material, EffectParams(), frozenset()
+    material, effect_params = pset.material, EffectParams()
+    effects: frozenset[str] = frozenset()
     if (dataset.path / "hysteresis.csv").exists():
         mat = state.get("material")
         if mat is None:
@@ -277,9 +278,9 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             if state_dir is not None:  # the figures need the diagnosis, which the saved state does not keep
                 for which in ("before", "after"):
                     save_figure_atomic(diag.analysis_figure(which), state_dir / f"material_residuals_{which}.png")
-            state["material"] = (mat)
+            state["material"] = mat
             timings["material_s"] = time.perf_counter() - t0
-            state["timings"] = (timings)
+            state["timings"] = timings
         material = ZenerParams(**mat["material_SI"])
         effects = frozenset(mat["enabled"])
         effect_params = EffectParams(**mat["effect_params_SI"])
@@ -310,9 +311,9 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             fric = {rail: [fit.rails[rail][k] for k in FRICTION_NAMES] for rail in rails}
         else:
             fric = {rail: [float(x) for x in friction_csv_start(dataset, rail)] for rail in rails}
-        state["friction"] = (fric)
+        state["friction"] = fric
         timings["friction_s"] = time.perf_counter() - t0
-        state["timings"] = (timings)
+        state["timings"] = timings
     current = _RunModel(material, pset.drive, {r: tuple(v) for r, v in fric.items()}, effects, effect_params)
     steady = [r for r in rails if current.friction[r][1] >= 0]
     data = {rail: prepare_rail(dataset, rail, cfg.run_in_s, cfg.band) for rail in rails}
@@ -344,25 +345,28 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     while sum(d["accepted"] for d in decisions) < cfg.max_effects:
         if rnd is None:
             tried = {d["name"] for d in decisions if not d.get("deferred")}
-            groups, slow, harmonics = [], {}, {}
+            groups: list[LineGroup] = []
+            slow: dict[str, float] = {}
+            harmonics: dict[str, float] = {}
             for rail in steady:
                 groups += _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db)
                 slow |= _low_speed_excess(data[rail], evals[rail][0])
                 harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
             runs = {r.run_id: r for r in dataset.runs}
             resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
-            cands = [c for c in candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db,
-                                                         resolution) if c.name not in tried and c.name in effect_registry.CATALOG]
+            found = candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db, resolution)
+            cands = [c for c in found if c.name not in tried and c.name in effect_registry.CATALOG]
             if not cands:
                 break
-            rnd = {"first": len(decisions), "candidates": [_candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
-            state["round"] = (rnd)
+            rnd = {"first": len(decisions),
+                   "candidates": [_candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
+            state["round"] = rnd
         for cand in map(_candidate_from_json, rnd["candidates"]):
             if any(d["name"] == cand.name for d in decisions[rnd["first"]:]):
                 continue  # decided before an interruption
             log(f"phase 4: candidate {cand.name} — {cand.evidence}")
             decisions.append(_try_candidate(model, data, steady, current, cand, cfg, state, len(decisions), progress))
-            state["decisions"] = (decisions)
+            state["decisions"] = decisions
         # keep only the best accepted effect of this round; the others are tried again from the extended model
         this_round = decisions[rnd["first"]:]
         best = best_accepted(this_round, lambda d: d["accepted"], lambda d: d["criterion_gain"])
@@ -373,16 +377,16 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                 d["evidence"] += " (deferred: a stronger effect was added in the same round; re-examined after it)"
         rnd = None
         state["round"] = None
-        state["decisions"] = (decisions)
+        state["decisions"] = decisions
         if best is None:
             break
         current = _extended(current, best)
         evals = evaluate(current)
     timings["effects_s"] = timings.get("effects_s", 0.0) + time.perf_counter() - t0
-    state["timings"] = (timings)
+    state["timings"] = timings
 
     # 5. final errors and what stays unexplained
-    seen = {}
+    seen: dict[tuple, LineGroup] = {}
     _record_decisions(report, decisions)
     errors_after = np.concatenate([evals[r][1] for r in rails])
     report["final"]["spectral_error_db"] = float(np.sqrt(np.mean(errors_after**2)))

@@ -28,7 +28,8 @@ def residual_figure(report: dict):
     import matplotlib.pyplot as plt
 
     data = report["data"]
-    rows = [(rail, i) for rail in sorted(data) if rail in report["residual_before"] for i in range(len(data[rail].runs))]
+    rows = [(rail, i) for rail in sorted(data) if rail in report["residual_before"]
+            for i in range(len(data[rail].runs))]
     cols = 3
     nrows = -(-len(rows) // cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 2.4 * nrows), squeeze=False, sharey=True,

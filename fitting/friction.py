@@ -25,18 +25,17 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import MutableMapping
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxchain.errors import DatasetError
-from jaxchain.model import ChainModel, GRAVITY_M_S2
 from jaxchain.effects import EFFECT_SCALE
+from jaxchain.engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
+from jaxchain.errors import DatasetError
+from jaxchain.model import GRAVITY_M_S2, ChainModel
 from jaxchain.params import (
     DriveParams,
     EffectParams,
@@ -48,7 +47,6 @@ from jaxchain.params import (
 )
 from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset, Run
-from jaxchain.engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
 from jaxchain.sensor import logger_filter
 from jaxchain.simulate import choose_time_step
 from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records
@@ -256,7 +254,7 @@ class Descent:
 
 
 def descend(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior: np.ndarray | None = None,
-            prior_weight: float = 0.0, iterations: int, state: MutableMapping[str, Any] | None = None,
+            prior_weight: float = 0.0, iterations: int, state: ResumeState | None = None,
             key: str = "descent", progress: bool, label: str | None = None) -> Descent:
     """Levenberg–Marquardt (:func:`fitting._lm.lm_host`) from the ``descents`` best of the starts,
     in the scaled unknowns z = θ/scale, on the weighted dB spectral residuals.
@@ -293,7 +291,7 @@ def descend(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior:
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
-                progress: bool, label: str | None = None, state: MutableMapping[str, Any] | None = None,
+                progress: bool, label: str | None = None, state: ResumeState | None = None,
                 key: str = "grid") -> tuple[np.ndarray, np.ndarray, float]:
     """Derivative-free fit on statistics (band levels in dB) for chaotic (stick–slip) records.
 
@@ -463,8 +461,11 @@ def friction_figures(fit: FrictionFit, dataset: Dataset):
         ax.axis("off")
     fig_m, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
     v = np.linspace(0, 0.35, 50)
+    measured = dataset.friction
     for rail, r in fit.rails.items():
-        meas = dataset.friction[dataset.friction.rail == rail]
+        if measured is None:  # a fit needs friction.csv, so this does not happen
+            continue
+        meas = measured[measured.rail == rail]
         ax.plot(meas.speed_m_s, meas.mu, "o", ms=3, alpha=0.5, label=f"{rail}: friction.csv")
         ax.plot(v, r["mu0"] + r["G_s_per_m"] * v, label=f"{rail}: fitted (no load)")
     ax.set(xlabel="speed (m/s)", ylabel="μ", title="friction characteristic")

@@ -445,7 +445,7 @@ def fit_hysteresis(
         coarse, full = (tuple(jnp.asarray(a) for a in problem.arrays(k)) for k in (stride, 1))
         solve = None
         for i in range(batches):
-            if i in done:
+            if i in done and folder is not None:
                 with np.load(folder / f"batch_{i:05d}.npz") as z:
                     results[i] = {k: z[k] for k in z.files}
                 continue

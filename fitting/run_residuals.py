@@ -47,7 +47,8 @@ def residual_db(psd_meas: np.ndarray, psd_sim: np.ndarray, noise: np.ndarray) ->
 
 @dataclasses.dataclass(frozen=True)
 class ResidualLine:
-    """A peak of one run's residual: frequency (Hz), strength above the model (dB), measured level above the floor (dB)."""
+    """A peak of one run's residual: frequency (Hz), strength above the model (dB), measured level above
+    the floor (dB)."""
 
     run_id: str
     frequency_hz: float
@@ -149,7 +150,7 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
         return max(1.5 * resolution_hz, 0.01 * f)
 
     def matches(target_of_run) -> list[ResidualLine]:
-        found = {}
+        found: dict[str, ResidualLine] = {}
         for line in left:
             target = target_of_run(line.run_id)
             if abs(line.frequency_hz - target) <= tol(target):
@@ -160,8 +161,9 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
 
     while left:
         ref = left[0]
-        hypotheses = [("order", fam, matches(lambda rid, fam=fam, ref=ref: ref.frequency_hz / base[ref.run_id][fam]
-                                             * base[rid][fam])) for fam in FAMILIES]
+        hypotheses: list[tuple[str, str | None, list[ResidualLine]]] = [
+            ("order", fam, matches(lambda rid, fam=fam, ref=ref: ref.frequency_hz / base[ref.run_id][fam]
+                                   * base[rid][fam])) for fam in FAMILIES]
         hypotheses.append(("fixed", None, matches(lambda rid, ref=ref: ref.frequency_hz)))
 
         def telling(h):  # runs matched, if they can tell this hypothesis from a fixed line (or an order)
@@ -173,7 +175,7 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
             kind, fam, members = "single", None, [ref]
         members = sorted(members, key=lambda line: line.frequency_hz)
         order = fraction = None
-        if kind == "order":
+        if kind == "order" and fam is not None:
             order = float(np.median([m.frequency_hz / base[m.run_id][fam] for m in members]))
             fraction = simple_fraction(order) if fam == "meshing" else None
         groups.append(LineGroup(kind, fam, order, fraction, float(np.median([m.frequency_hz for m in members])),

@@ -52,6 +52,7 @@ switch float64 on inside; the traced building blocks (:func:`element_strain`,
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -59,7 +60,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
-from jaxchain.effects import EFFECT_FIELDS, REGISTRY, Effect, check_effects, effects_where
+from jaxchain.effects import EFFECT_FIELDS, REGISTRY, check_effects, effects_where
 from jaxchain.material import elastic_strain, zener_step
 from jaxchain.params import EffectParams, ZenerParams
 
@@ -128,9 +129,10 @@ def material_effects(effects) -> frozenset[str]:
     return names
 
 
-def _arms(effects: frozenset[str]) -> tuple[Effect, ...]:
-    """The switched-on effects with a parallel element (one force state each), in registry order."""
-    return tuple(e for e in effects_where(effects, "material") if e.tensile is not None and e.tensile.arm_step)
+def _arms(effects: frozenset[str]) -> tuple[Callable, ...]:
+    """The arm steps of the switched-on effects with a parallel element (one force state each), in registry order."""
+    terms = (e.tensile for e in effects_where(effects, "material"))
+    return tuple(t.arm_step for t in terms if t is not None and t.arm_step is not None)
 
 
 def _element_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects: frozenset[str],
@@ -142,7 +144,7 @@ def _element_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects
         if e.tensile is not None and e.tensile.k1_extra is not None:
             k1_extra = k1_extra + e.tensile.k1_extra(strain_old, fx)
     f_z = zener_step(f_z, strain_old, strain_new, dt_s, mat, k1_extra=k1_extra)
-    arms = [e.tensile.arm_step(f, strain_old, strain_new, dt_s, fx) for e, f in zip(_arms(effects), arms)]
+    arms = [step(f, strain_old, strain_new, dt_s, fx) for step, f in zip(_arms(effects), arms)]
     return (f_z, *arms)
 
 
@@ -472,7 +474,7 @@ def virtual_tensile_test(
             force.append(np.asarray(f))
             reversals.append(np.asarray(r))
             total += chunk
-    disp_all, force_all, rev_all = (np.concatenate(a) for a in (disp, force, reversals))
+    disp_all, force_all, rev_all = np.concatenate(disp), np.concatenate(force), np.concatenate(reversals)
     n = int(np.argmax(rev_all >= 2 * cycles)) + 1
     rng = np.random.default_rng(seed)
     return HysteresisTest(

@@ -65,7 +65,8 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
             w = load * GRAVITY_M_S2 / rig.carry_length_m
             for v in (0.05, 0.1, 0.15, 0.2, 0.25, 0.3):
                 mu = float(shown.mu0) + float(shown.G_s_per_m) * v + float(shown.H_m_per_N) * w
-                rows.append({"rail": rail, "load_kg": load, "speed_m_s": v, "mu": mu + rng.normal(scale=friction_noise)})
+                rows.append({"rail": rail, "load_kg": load, "speed_m_s": v,
+                             "mu": mu + rng.normal(scale=friction_noise)})
     write_csv_atomic(pd.DataFrame(rows), out / "friction.csv")
     return out
 

@@ -9,8 +9,8 @@ with the set empty the model is exactly the base model and costs nothing extra.
 =================  =====================================================  ==========================================
 name               term                                                   parameters
 =================  =====================================================  ==========================================
-``maxwell2``       a second Maxwell arm (spring k3 in series with damper  ``maxwell2_k_N_per_m``, ``maxwell2_d_Ns_per_m``
-                   d3) in parallel with each element
+``maxwell2``       a second Maxwell arm (spring k3 in series with damper  ``maxwell2_k_N_per_m``,
+                   d3) in parallel with each element                      ``maxwell2_d_Ns_per_m``
 ``stiffening``     k1 grows with deformation: k1 + p6·Δq⁺                 ``stiffening_p6_N_per_m2``
 ``drive_ripple``   sprocket speed ripple locked to a gear ratio:          ``ripple_amplitude``, ``ripple_ratio``
                    v_drive·(1 + a·sin(2π·ratio·f_rot·t)), f_rot = f_z/z
@@ -20,8 +20,8 @@ name               term                                                   parame
 ``meshing_impact`` an impulse at each tooth engagement, growing with       ``impact_N_s_per_m_s``
                    speed: J = a·v per engagement
 ``stribeck``       friction rises at low speed: μ + dμ·exp(−(v/v_s)²)     ``stribeck_dmu``, ``stribeck_v_s_m_s``
-``fixed_ripple``   a drive speed ripple at a fixed frequency in Hz (not   ``fixed_ripple_amplitude``, ``fixed_ripple_hz``
-                   locked to any order; outside the diagnosis' catalog,
+``fixed_ripple``   a drive speed ripple at a fixed frequency in Hz (not   ``fixed_ripple_amplitude``,
+                   locked to any order; outside the diagnosis' catalog,   ``fixed_ripple_hz``
                    for virtual rigs that test "unexplained")
 =================  =====================================================  ==========================================
 
@@ -250,8 +250,9 @@ def drive_motion(effects: frozenset[str], e: EffectParams, t, speed_m_s, pitch_m
     :func:`fixed_ripple_motion`); each offset's rate is its exact time derivative."""
     offset = speed = 0.0
     for effect in effects_where(effects, "drive"):
-        o, s = effect.chain_term(e, t, speed_m_s, pitch_m, teeth)
-        offset, speed = offset + o, speed + s
+        if effect.chain_term is not None:
+            o, s = effect.chain_term(e, t, speed_m_s, pitch_m, teeth)
+            offset, speed = offset + o, speed + s
     return offset, speed
 
 

@@ -16,11 +16,11 @@ import dataclasses
 import numpy as np
 
 from .layout import LayoutField, layout_field
+from .rig import Rig
 
 RECOMMENDED_SEGMENT_LINKS = 2
 """K recommended for fitting and sweeps: spectra within 3 % of the full model up to 50 Hz
 (docs/model.md, "Reduced model")."""
-from .rig import Rig
 
 GRAVITY_M_S2 = 9.81
 FRICTION_REG_SPEED_M_S = 1.0e-3
@@ -102,7 +102,8 @@ def build_model(rig: Rig, segment_links: int = 1, ramp: str | None = None) -> Ch
         mass_kg=K * rig.link_mass_kg,
         initial_position_m=positions,
         tracked=tracked,
-        layout=layout_field(rig, blend_m=min(P, max(shortest, rig.pitch_m)), ramp=ramp or ("smoothstep" if K == 1 else "bspline")),
+        layout=layout_field(rig, blend_m=min(P, max(shortest, rig.pitch_m)),
+                            ramp=ramp or ("smoothstep" if K == 1 else "bspline")),
         next_index=np.roll(np.arange(n, dtype=np.int32), -1),
         prev_index=np.roll(np.arange(n, dtype=np.int32), 1),
     )

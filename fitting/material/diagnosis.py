@@ -106,7 +106,7 @@ class MaterialDiagnosis:
 
     def paper_units(self) -> dict[str, dict[str, float | str]]:
         """Final p1–p5 and effect parameters in the paper's units (N/mm, N·s/mm, 1/mm, s/mm, N/mm²)."""
-        out = {name: {"value": float(getattr(self.params, f)) / 1e3, "unit": unit}
+        out: dict[str, dict[str, float | str]] = {name: {"value": float(getattr(self.params, f)) / 1e3, "unit": unit}
                for name, unit, f in zip(PARAMETERS, PAPER_UNITS, _SI_FIELDS)}
         values = effect_values(self.effects, self.effect_params)
         if "maxwell2" in values:

@@ -136,7 +136,7 @@ def _arrays(problem: HysteresisProblem) -> _Arrays:
     force = force * mask
     with jax.enable_x64(True):
         dev = [jnp.asarray(a, jnp.float64) for a in (dt, strain, force, mask)]
-    return _Arrays(*dev, n_samples=int(mask.sum()), shape=strain.shape,
+    return _Arrays(dev[0], dev[1], dev[2], dev[3], n_samples=int(mask.sum()), shape=strain.shape,
                    max_strain_m=float(np.max(strain * mask)))
 
 
