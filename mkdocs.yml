@@ -69,5 +69,6 @@ nav:
       - "Close-loop report: rig-example": close-loop-rig-example.md
       - Experiments: experiments.md
       - Benchmarks: benchmarks.md
+  - Architecture: architecture.md
   - API reference: api.md
   - Changelog: changelog.md

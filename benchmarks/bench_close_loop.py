@@ -63,8 +63,8 @@ def main() -> None:
     t0 = time.perf_counter()
     report = close_loop(ds, build_model(ds.rig, cfg.segment_links), pset, cfg, state_dir=out, progress=False)
     print(json.dumps({"dataset": str(folder), "virtual_rig_s": made, "close_loop_s": time.perf_counter() - t0,
-                      "phases_s": report["timings_s"], "effects": [e["name"] for e in report["effects"]],
-                      "baseline": report["baseline"], "final": report["final"]}, indent=1))
+                      "phases_s": report.timings_s, "effects": [e["name"] for e in report.effects],
+                      "baseline": report.baseline, "final": report.final}, indent=1))
 
 
 if __name__ == "__main__":

@@ -115,7 +115,8 @@ def lm_scan(residuals_and_jacobian: Callable, theta0, *, steps: int, rule: Dampi
         steps: iterations (static).
         rule: the damping rule.
         active: (k,) 1 for entries that move (default all).
-        lower, upper: bounds of θ, scalars or (k,).
+        lower: lower bounds of θ, a scalar or (k,).
+        upper: upper bounds of θ, a scalar or (k,).
 
     Returns:
         θ (S, k), the sum of squares (S,), and the residuals (M,) and Jacobian (M, k) of the best start.
@@ -190,8 +191,10 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
         iterations: at most this many iterations (fewer when every step is below ``rule.step_tol``).
         descents: how many of the best starts descend.
         rule: the damping rule.
-        state, key: where the progress is kept (``None``: nowhere).
-        progress, label: a progress bar.
+        state: where the progress is kept (``None``: nowhere).
+        key: its key in ``state``.
+        progress: show a progress bar.
+        label: the bar's label.
     """
     saved = None if state is None else state.get(key)
     if saved is None:

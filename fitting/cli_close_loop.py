@@ -66,9 +66,9 @@ def _run(args: argparse.Namespace) -> int:
     js, md = write_report(report, args.out)
     for f in args.out.glob(".*_state.json"):  # a finished run needs no resume state
         f.unlink()
-    b, f = report["baseline"], report["final"]
-    print(f"effects added: {', '.join(e['name'] for e in report['effects']) or 'none'}; "
-          f"unexplained lines: {len(report['unexplained'])}")
+    b, f = report.baseline, report.final
+    print(f"effects added: {', '.join(e['name'] for e in report.effects) or 'none'}; "
+          f"unexplained lines: {len(report.unexplained)}")
     print(f"hysteresis RMSE {b['hysteresis_rmse_N']} → {f['hysteresis_rmse_N']} N; "
           f"spectral error {b['spectral_error_db']} → {f['spectral_error_db']} dB "
           f"({time.perf_counter() - t0:.0f} s); wrote {js} and {md}")

@@ -49,6 +49,7 @@ from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams
 from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset
 
+from .close_loop_result import CloseLoopReport
 from .friction import (
     FRICTION_NAMES,
     ModelSpec,
@@ -236,7 +237,8 @@ def _low_speed_excess(data: RailRuns, psd: np.ndarray) -> dict[str, float]:
 
 
 def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: CloseLoopConfig | None = None, *,
-               state_dir: Path | None = None, restart: bool = False, progress: bool = True, log=print) -> dict:
+               state_dir: Path | None = None, restart: bool = False, progress: bool = True,
+               log=print) -> CloseLoopReport:
     """Fit, diagnose, extend and refit; returns the report (``report.json``'s content plus figure data).
 
     Args:
@@ -257,9 +259,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     state = ResumeState(None if state_dir is None else state_dir / ".close_loop_state.json",
                         Fingerprint.of("close-loop", files={"dataset": dataset.path}, options=options), restart=restart)
     timings = dict(state.get("timings") or {})
-    report: dict = {"dataset": dataset.rig.name, "baseline": {"hysteresis_rmse_N": None, "spectral_error_db": None},
-                    "effects": [], "rejected": [], "unexplained": [],
-                    "final": {"hysteresis_rmse_N": None, "spectral_error_db": None}, "fitted": {}}
+    report = CloseLoopReport(dataset.rig.name)
 
     # 1. material
     t0 = time.perf_counter()
@@ -284,16 +284,16 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         material = ZenerParams(**mat["material_SI"])
         effects = frozenset(mat["enabled"])
         effect_params = EffectParams(**mat["effect_params_SI"])
-        report["baseline"]["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
-        report["final"]["hysteresis_rmse_N"] = mat["final_rmse_N"]
+        report.baseline["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
+        report.final["hysteresis_rmse_N"] = mat["final_rmse_N"]
         _record_decisions(report, mat["decisions"])
-        for e in report["effects"]:  # the final model's values (a later effect refits the earlier ones)
+        for e in report.effects:  # the final model's values (a later effect refits the earlier ones)
             e["params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields({e["name"]})}
-    report["fitted"]["material"] = {k: float(v) for k, v in material.to_paper_units().items()}
-    report["fitted"]["effects"] = sorted(effects)
-    report["fitted"]["effect_params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields(effects)}
+    report.fitted["material"] = {k: float(v) for k, v in material.to_paper_units().items()}
+    report.fitted["effects"] = sorted(effects)
+    report.fitted["effect_params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields(effects)}
     if not dataset.runs:
-        report["timings_s"] = timings
+        report.timings_s = timings
         return report
 
     # 2. friction
@@ -328,9 +328,9 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     t0 = time.perf_counter()
     base_eval = evaluate(current)
     errors_before = np.concatenate([base_eval[r][1] for r in rails])
-    report["baseline"]["spectral_error_db"] = float(np.sqrt(np.mean(errors_before**2)))
-    report["per_run_before_db"] = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, base_eval[r][1])}
-    report["residual_before"] = {r: base_eval[r][0] for r in rails}
+    report.baseline["spectral_error_db"] = float(np.sqrt(np.mean(errors_before**2)))
+    report.per_run_before_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, base_eval[r][1])}
+    report.residual_before = {r: base_eval[r][0] for r in rails}
     timings["baseline_s"] = timings.get("baseline_s", 0.0) + time.perf_counter() - t0
 
     # 4. candidates, one effect after another; a round's candidates are saved before they are fitted,
@@ -389,21 +389,21 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     seen: dict[tuple, LineGroup] = {}
     _record_decisions(report, decisions)
     errors_after = np.concatenate([evals[r][1] for r in rails])
-    report["final"]["spectral_error_db"] = float(np.sqrt(np.mean(errors_after**2)))
-    report["per_run_after_db"] = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, evals[r][1])}
-    report["residual_after"] = {r: evals[r][0] for r in rails}
+    report.final["spectral_error_db"] = float(np.sqrt(np.mean(errors_after**2)))
+    report.per_run_after_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, evals[r][1])}
+    report.residual_after = {r: evals[r][0] for r in rails}
     for rail in steady:
         for g in _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db):
             if g.kind != "single" and g.strength_db >= cfg.line_strength_db:
                 key = (g.kind, g.family, round(g.order or g.frequency_hz, 2))
                 seen.setdefault(key, g)
-    report["unexplained"] = [g.to_json() for g in sorted(seen.values(), key=lambda g: -g.strength_db * len(g.lines))]
-    report["fitted"]["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
-    report["fitted"]["effects"] = sorted(current.effects)
-    report["fitted"]["effect_params"] = {k: float(getattr(current.effect_params, k))
+    report.unexplained = [g.to_json() for g in sorted(seen.values(), key=lambda g: -g.strength_db * len(g.lines))]
+    report.fitted["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
+    report.fitted["effects"] = sorted(current.effects)
+    report.fitted["effect_params"] = {k: float(getattr(current.effect_params, k))
                                          for k in _effect_fields(current.effects)}
-    report["data"] = data
-    report["timings_s"] = timings
+    report.data = data
+    report.timings_s = timings
     return report
 
 
@@ -422,11 +422,11 @@ def _candidate_from_json(doc: dict) -> Candidate:
                                "span": tuple(doc["span"])}))
 
 
-def _record_decisions(report: dict, decisions: list[dict]) -> None:
+def _record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
     """Add each effect's last decision to the report's ``effects`` (added) or ``rejected``."""
     last = {d["name"]: d for d in decisions}
     for d in last.values():
-        (report["effects"] if d["accepted"] else report["rejected"]).append(
+        (report.effects if d["accepted"] else report.rejected).append(
             {k: d[k] for k in ("name", "params", "evidence", "criterion_gain")})
 
 

@@ -173,4 +173,4 @@ def test_state_of_other_settings_is_refused(tmp_path_factory, tmp_path):
                    log=lambda m: None)
     report = close_loop(ds, build_model(ds.rig, K), load_params(), dataclasses.replace(other, run_in_s=4.0),
                         state_dir=tmp_path, restart=True, progress=False, log=lambda m: None)
-    assert report["effects"] == []
+    assert report.effects == []

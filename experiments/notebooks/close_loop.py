@@ -74,8 +74,8 @@ pd.DataFrame([vars(r) for r in ds.runs])
 
 # %%
 report = close_loop(ds, build_model(ds.rig, config.segment_links), pset, config, progress=not QUICK)
-print(f"spectral error: {report['baseline']['spectral_error_db']:.2f} dB (base model) → "
-      f"{report['final']['spectral_error_db']:.2f} dB (extended)")
+print(f"spectral error: {report.baseline['spectral_error_db']:.2f} dB (base model) → "
+      f"{report.final['spectral_error_db']:.2f} dB (extended)")
 
 # %% [markdown]
 # ## The decisions
