@@ -202,6 +202,11 @@ def test_fit_hysteresis_refuses_the_state_of_another_fit(tmp_path):
     assert len(list((tmp_path / "state").glob("batch_*.npz"))) == 2
     with pytest.raises(RuntimeError, match="option seed 0 → 1"):
         fit_hysteresis(data, starts=2, batch_starts=1, adam_steps=2, lm_steps=1, seed=1, checkpoint=tmp_path / "state")
+    again = fit_hysteresis(data, starts=2, batch_starts=1, adam_steps=2, lm_steps=1, seed=1,
+                           checkpoint=tmp_path / "state", restart=True)  # --restart: the old state is discarded
+    saved = json.loads((tmp_path / "state" / "state.json").read_text())
+    assert saved["fingerprint"]["options"]["seed"] == 1 and saved["data"]["batches"] == [0, 1]
+    assert np.isfinite(again.loss_N2)
 
 
 # ------------------------------------------------------------------ atomic writes
@@ -266,15 +271,13 @@ def test_a_crash_halfway_through_an_atomic_write_leaves_the_old_file_or_none(tmp
 
 
 def test_a_crash_inside_a_checkpoint_write_leaves_no_batch_file(tmp_path, monkeypatch):
-    from fitting import hysteresis
-
-    def crash(path, **arrays):
-        Path(path).write_bytes(b"PK\x03\x04half")
+    def crash(file, **arrays):
+        file.write(b"PK\x03\x04half")
         raise Crash("crashed inside np.savez")
 
-    monkeypatch.setattr(hysteresis.np, "savez", crash)
+    monkeypatch.setattr(io.np, "savez", crash)
     with pytest.raises(Crash):
-        hysteresis._write_npz_atomic(tmp_path / "batch_00000.npz", theta=np.zeros(3))
+        io.write_npz_atomic(tmp_path / "batch_00000.npz", theta=np.zeros(3))
     assert list(tmp_path.iterdir()) == []
 
 
