@@ -6,7 +6,7 @@ so an interrupted run resumes where it stopped):
 1. **Material.** With hysteresis tests: the base fit of p1–p5, its residual
    analysed, material effects of the catalog (``maxwell2``, ``stiffening``)
    added where a penalised criterion accepts them
-   (:func:`fitting.material_effects.diagnose_material`).
+   (:func:`fitting.material.diagnose_material`).
 2. **Friction.** Each rail's μ0, G, H fitted to the runs' spectra with the
    material of phase 1 (:func:`fitting.friction.fit_friction`), or taken from
    friction.csv (``fit_friction=False``).
@@ -18,7 +18,9 @@ so an interrupted run resumes where it stopped):
    Levenberg–Marquardt through the simulator, from several starts simulated
    at once; the order-type parameter (gear ratio, cavities) is read off the
    line and held. An effect is added only if it lowers the BIC by more than
-   ``min_bic_gain`` *and* the spectral error of the runs by ``min_error_drop``;
+   ``selection.min_bic_gain`` *and* the spectral error of the runs by
+   ``selection.min_error_drop`` (:data:`fitting.select.RUN_RULE`, the material phase's rule with
+   its own thresholds);
    then the lines are found again from the extended model and the next effect
    is sought (effects one after another).
 5. **Report.** The spectral error before and after, the effects with their
@@ -33,37 +35,38 @@ weighted bins (Hann-windowed Welch bins are correlated with their neighbours).
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
 import time
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchain.effects import CATALOG
-from jaxchain.io import save_figure_atomic, write_json_atomic
+from jaxchain import effects as effect_registry
+from jaxchain.effects import REGISTRY
+from jaxchain.io import save_figure_atomic
 from jaxchain.model import ChainModel
-from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams
+from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams, field_floats
+from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset
 
-from .friction import FRICTION_NAMES, ModelSpec, RailRuns, RailSimulator, fit_friction, friction_csv_start, \
-    grid_search, levenberg_marquardt, prepare_rail
+from .close_loop_result import CloseLoopReport
+from .friction import (
+    FRICTION_NAMES,
+    ModelSpec,
+    RailRuns,
+    RailSimulator,
+    descend,
+    fit_friction,
+    friction_csv_start,
+    grid_search,
+    prepare_rail,
+)
 from .run_residuals import LineGroup, find_lines, group_lines, residual_db
+from .select import RUN_RULE, SelectionRule, best_accepted, bic
 from .spectra import spectral_residuals
 
-SIGNATURES = {
-    "drive_ripple": "a line locked to the sprocket rotation f_z/z at an order that is no multiple of the teeth "
-                    "(a gear stage turning at that ratio), seen at several speeds",
-    "pitch_pattern": "a line locked to the meshing frequency at a fraction k/c (c = 2…8 links per mold pattern), "
-                     "seen at several speeds",
-    "meshing_impact": "the integer meshing harmonics 2·f_z, 3·f_z, … above the model, more so at higher speed",
-    "stribeck": "the slow runs (≤ 0.08 m/s) of a steady-sliding rail vibrate broadband above the model (stick–slip "
-                "from a falling friction at low speed)",
-    "maxwell2": "hysteresis residual that depends on rate and drifts from cycle to cycle (seen by the material phase)",
-    "stiffening": "hysteresis residual growing with force level, same sign at all rates (material phase)",
-}
-"""The residual signature that points to each catalog effect."""
+SIGNATURES = {name: effect.signature for name, effect in REGISTRY.items() if effect.in_catalog}
+"""The residual signature that points to each catalog effect (:data:`jaxchain.effects.REGISTRY`)."""
 
 LOW_SPEED_M_S = 0.08
 """Runs at or below this speed are the stribeck signature's evidence."""
@@ -106,9 +109,17 @@ class CloseLoopConfig:
     candidates_per_round: int = 2
     max_effects: int = 4
     line_strength_db: float = 10.0
-    min_bic_gain: float = 10.0
-    min_error_drop: float = 0.05
+    selection: SelectionRule = RUN_RULE
     fit_speed_from_m_s: float = 0.15
+
+
+def candidate_of(name: str, held: dict, evidence: str, score: float) -> Candidate:
+    """A candidate of a registered effect: its fitted parameters, starts and fit kind from
+    :data:`jaxchain.effects.REGISTRY`, ``held`` read off the residual."""
+    e = REGISTRY[name]
+    if set(held) != set(e.held):
+        raise ValueError(f"{name} holds {list(e.held)} read off the residual, got {sorted(held)}")
+    return Candidate(name, e.fitted, held, np.array(e.starts, float), evidence, score, e.slow_runs, e.span)
 
 
 def _order_is_multiple(order: float, step: float, tolerance: float) -> bool:
@@ -135,55 +146,34 @@ def candidates_from_residual(groups: list[LineGroup], runs: dict, low_speed_exce
 
     teeth = {runs[rid].teeth for g in groups for rid in g.run_ids}
     for g in groups:
-        if g.kind != "order" or len(g.lines) < 2 or g.strength_db < min_strength_db:
+        if g.kind != "order" or g.order is None or len(g.lines) < 2 or g.strength_db < min_strength_db:
             continue
         score = g.strength_db * len(g.lines)
         tol = max(0.01, 1.5 * resolution_hz / g.frequency_hz)
         if g.family == "sprocket" and not all(_order_is_multiple(g.order, z, tol) for z in teeth):
-            offer(Candidate("drive_ripple", ("ripple_amplitude",), {"ripple_ratio": g.order},
-                            np.array([[a] for a in (0.001, 0.003, 0.01, 0.03)]), g.describe(), score))
+            offer(candidate_of("drive_ripple", {"ripple_ratio": g.order}, g.describe(), score))
         elif g.family == "meshing":
             if _order_is_multiple(g.order, 1.0, tol):
                 continue  # the integer harmonics: judged together below
             for c in range(2, 9):
                 if _order_is_multiple(g.order, 1.0 / c, tol):
-                    offer(Candidate("pitch_pattern", ("pitch_deviation_m",), {"pitch_cavities": float(c)},
-                                    np.array([[a] for a in (1e-5, 3e-5, 1e-4, 3e-4)]), g.describe(), score))
+                    offer(candidate_of("pitch_pattern", {"pitch_cavities": float(c)}, g.describe(), score))
                     break
     raised = {rid: e for rid, e in harmonic_excess_db.items() if e > min_strength_db / 2}
     if len(raised) >= 2:
         evidence = ("the integer meshing harmonics stand above the model (median over 2·f_z, 3·f_z, …): "
                     + ", ".join(f"{r} +{e:.1f} dB" for r, e in raised.items()))
-        offer(Candidate("meshing_impact", ("impact_N_s_per_m_s",), {},
-                        np.array([[a] for a in (0.3, 1.0, 3.0, 10.0, 30.0)]), evidence, sum(raised.values()) * 3))
+        offer(candidate_of("meshing_impact", {}, evidence, sum(raised.values()) * 3))
     slow = {rid: e for rid, e in low_speed_excess_db.items() if e > 3.0}
     if len(slow) >= 2:
         evidence = "slow runs above the model, broadband: " + ", ".join(f"{r} +{e:.1f} dB" for r, e in slow.items())
-        offer(Candidate("stribeck", ("stribeck_dmu", "stribeck_v_s_m_s"), {}, np.array([[0.1, 0.05]]), evidence,
-                        sum(slow.values()) * 3, slow_runs=True, span=(0.2, 0.09)))
+        offer(candidate_of("stribeck", {}, evidence, sum(slow.values()) * 3))
     return sorted(out.values(), key=lambda c: -c.score)
 
 
-def bic(rss: float, n_bins: int, k: int) -> float:
-    """n_eff·ln(RSS/n_eff) + k·ln(n_eff), n_eff = n_bins/2 (see the module docstring)."""
-    n = max(n_bins / 2.0, 1.0)
-    return n * math.log(max(rss, 1e-300) / n) + k * math.log(n)
-
-
-class _State:
-    """The saved progress of one close-loop run (OUT/.close_loop_state.json)."""
-
-    def __init__(self, path: Path | None):
-        self.path = path
-        self.data = json.loads(path.read_text()) if path is not None and path.exists() else {}
-
-    def get(self, key):
-        return self.data.get(key)
-
-    def put(self, key, value):
-        self.data[key] = value
-        if self.path is not None:
-            write_json_atomic(self.data, self.path)
+def spectral_bic(rss: float, n_bins: int, k: int) -> float:
+    """:func:`fitting.select.bic` with n_eff = n_bins/2 (see the module docstring)."""
+    return bic(rss, max(n_bins / 2.0, 1.0), k)
 
 
 @dataclasses.dataclass
@@ -247,7 +237,8 @@ def _low_speed_excess(data: RailRuns, psd: np.ndarray) -> dict[str, float]:
 
 
 def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: CloseLoopConfig | None = None, *,
-               state_dir: Path | None = None, progress: bool = True, log=print) -> dict:
+               state_dir: Path | None = None, restart: bool = False, progress: bool = True,
+               log=print) -> CloseLoopReport:
     """Fit, diagnose, extend and refit; returns the report (``report.json``'s content plus figure data).
 
     Args:
@@ -255,47 +246,54 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         model: the (reduced) chain model of the dataset's rig, for the runs.
         pset: material and drive to use where the dataset has no hysteresis tests, and friction where
             it has no friction.csv.
-        state_dir: where the progress is saved (an interrupted run resumes from it).
+        state_dir: where the progress is saved (an interrupted run resumes from it):
+            ``.close_loop_state.json`` (:class:`jaxchain.resume.ResumeState`, fingerprinted by the
+            dataset's files, the configuration, ``pset`` and the model) and the states of the
+            material and friction fits beside it.  A state of other inputs or settings is
+            refused (:class:`jaxchain.resume.StaleStateError`, naming what differs).
+        restart: discard the saved states and start over.
     """
     cfg = config or CloseLoopConfig()
-    state = _State(None if state_dir is None else state_dir / ".close_loop_state.json")
+    options = {"config": dataclasses.asdict(cfg), "segments": model.segments, "material": field_floats(pset.material),
+               "drive": field_floats(pset.drive), "friction": {r: field_floats(f) for r, f in pset.friction.items()}}
+    state = ResumeState(None if state_dir is None else state_dir / ".close_loop_state.json",
+                        Fingerprint.of("close-loop", files={"dataset": dataset.path}, options=options), restart=restart)
     timings = dict(state.get("timings") or {})
-    report: dict = {"dataset": dataset.rig.name, "baseline": {"hysteresis_rmse_N": None, "spectral_error_db": None},
-                    "effects": [], "rejected": [], "unexplained": [],
-                    "final": {"hysteresis_rmse_N": None, "spectral_error_db": None}, "fitted": {}}
+    report = CloseLoopReport(dataset.rig.name)
 
     # 1. material
     t0 = time.perf_counter()
-    material, effect_params, effects = pset.material, EffectParams(), frozenset()
+    material, effect_params = pset.material, EffectParams()
+    effects: frozenset[str] = frozenset()
     if (dataset.path / "hysteresis.csv").exists():
         mat = state.get("material")
         if mat is None:
             log("phase 1: material — hysteresis fit and residual analysis")
             from .hysteresis_data import load_hysteresis
-            from .material_effects import diagnose_material
+            from .material import diagnose_material
 
-            diag = diagnose_material(load_hysteresis(dataset.path), progress=progress,
+            diag = diagnose_material(load_hysteresis(dataset.path), progress=progress, restart=restart,
                                      state_file=None if state_dir is None else state_dir / ".material_state.json")
             mat = _material_json(diag)
             if state_dir is not None:  # the figures need the diagnosis, which the saved state does not keep
                 for which in ("before", "after"):
                     save_figure_atomic(diag.analysis_figure(which), state_dir / f"material_residuals_{which}.png")
-            state.put("material", mat)
+            state["material"] = mat
             timings["material_s"] = time.perf_counter() - t0
-            state.put("timings", timings)
+            state["timings"] = timings
         material = ZenerParams(**mat["material_SI"])
         effects = frozenset(mat["enabled"])
         effect_params = EffectParams(**mat["effect_params_SI"])
-        report["baseline"]["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
-        report["final"]["hysteresis_rmse_N"] = mat["final_rmse_N"]
+        report.baseline["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
+        report.final["hysteresis_rmse_N"] = mat["final_rmse_N"]
         _record_decisions(report, mat["decisions"])
-        for e in report["effects"]:  # the final model's values (a later effect refits the earlier ones)
+        for e in report.effects:  # the final model's values (a later effect refits the earlier ones)
             e["params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields({e["name"]})}
-    report["fitted"]["material"] = {k: float(v) for k, v in material.to_paper_units().items()}
-    report["fitted"]["effects"] = sorted(effects)
-    report["fitted"]["effect_params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields(effects)}
+    report.fitted["material"] = {k: float(v) for k, v in material.to_paper_units().items()}
+    report.fitted["effects"] = sorted(effects)
+    report.fitted["effect_params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields(effects)}
     if not dataset.runs:
-        report["timings_s"] = timings
+        report.timings_s = timings
         return report
 
     # 2. friction
@@ -308,13 +306,14 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             fit = fit_friction(dataset, material, pset.drive, model, run_in_s=cfg.run_in_s, band=cfg.band,
                                starts=cfg.friction_starts, iterations=cfg.friction_iterations,
                                fit_speed_from_m_s=cfg.fit_speed_from_m_s, effects=effects,
-                               effect_params=effect_params, state_dir=state_dir, progress=progress)
+                               effect_params=effect_params, state_dir=state_dir, restart=restart,
+                               progress=progress)
             fric = {rail: [fit.rails[rail][k] for k in FRICTION_NAMES] for rail in rails}
         else:
             fric = {rail: [float(x) for x in friction_csv_start(dataset, rail)] for rail in rails}
-        state.put("friction", fric)
+        state["friction"] = fric
         timings["friction_s"] = time.perf_counter() - t0
-        state.put("timings", timings)
+        state["timings"] = timings
     current = _RunModel(material, pset.drive, {r: tuple(v) for r, v in fric.items()}, effects, effect_params)
     steady = [r for r in rails if current.friction[r][1] >= 0]
     data = {rail: prepare_rail(dataset, rail, cfg.run_in_s, cfg.band) for rail in rails}
@@ -329,9 +328,9 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     t0 = time.perf_counter()
     base_eval = evaluate(current)
     errors_before = np.concatenate([base_eval[r][1] for r in rails])
-    report["baseline"]["spectral_error_db"] = float(np.sqrt(np.mean(errors_before**2)))
-    report["per_run_before_db"] = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, base_eval[r][1])}
-    report["residual_before"] = {r: base_eval[r][0] for r in rails}
+    report.baseline["spectral_error_db"] = float(np.sqrt(np.mean(errors_before**2)))
+    report.per_run_before_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, base_eval[r][1])}
+    report.residual_before = {r: base_eval[r][0] for r in rails}
     timings["baseline_s"] = timings.get("baseline_s", 0.0) + time.perf_counter() - t0
 
     # 4. candidates, one effect after another; a round's candidates are saved before they are fitted,
@@ -346,62 +345,65 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     while sum(d["accepted"] for d in decisions) < cfg.max_effects:
         if rnd is None:
             tried = {d["name"] for d in decisions if not d.get("deferred")}
-            groups, slow, harmonics = [], {}, {}
+            groups: list[LineGroup] = []
+            slow: dict[str, float] = {}
+            harmonics: dict[str, float] = {}
             for rail in steady:
                 groups += _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db)
                 slow |= _low_speed_excess(data[rail], evals[rail][0])
                 harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
             runs = {r.run_id: r for r in dataset.runs}
             resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
-            cands = [c for c in candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db,
-                                                         resolution) if c.name not in tried and c.name in CATALOG]
+            found = candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db, resolution)
+            cands = [c for c in found if c.name not in tried and c.name in effect_registry.CATALOG]
             if not cands:
                 break
-            rnd = {"first": len(decisions), "candidates": [_candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
-            state.put("round", rnd)
+            rnd = {"first": len(decisions),
+                   "candidates": [_candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
+            state["round"] = rnd
         for cand in map(_candidate_from_json, rnd["candidates"]):
             if any(d["name"] == cand.name for d in decisions[rnd["first"]:]):
                 continue  # decided before an interruption
             log(f"phase 4: candidate {cand.name} — {cand.evidence}")
-            decisions.append(_try_candidate(model, data, steady, current, cand, cfg, state_dir, progress))
-            state.put("decisions", decisions)
+            decisions.append(_try_candidate(model, data, steady, current, cand, cfg, state, len(decisions), progress))
+            state["decisions"] = decisions
         # keep only the best accepted effect of this round; the others are tried again from the extended model
         this_round = decisions[rnd["first"]:]
+        best = best_accepted(this_round, lambda d: d["accepted"], lambda d: d["criterion_gain"])
         accepted = [d for d in this_round if d["accepted"]]
-        best = max(accepted, key=lambda d: d["criterion_gain"]) if accepted else None
         for d in accepted:
             if d is not best:
                 d["accepted"], d["deferred"] = False, True
                 d["evidence"] += " (deferred: a stronger effect was added in the same round; re-examined after it)"
         rnd = None
-        state.data.pop("round", None)
-        state.put("decisions", decisions)
+        state["round"] = None
+        state["decisions"] = decisions
         if best is None:
             break
         current = _extended(current, best)
         evals = evaluate(current)
     timings["effects_s"] = timings.get("effects_s", 0.0) + time.perf_counter() - t0
-    state.put("timings", timings)
+    state["timings"] = timings
 
     # 5. final errors and what stays unexplained
-    seen = {}
+    seen: dict[tuple, LineGroup] = {}
     _record_decisions(report, decisions)
     errors_after = np.concatenate([evals[r][1] for r in rails])
-    report["final"]["spectral_error_db"] = float(np.sqrt(np.mean(errors_after**2)))
-    report["per_run_after_db"] = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, evals[r][1])}
-    report["residual_after"] = {r: evals[r][0] for r in rails}
+    report.final["spectral_error_db"] = float(np.sqrt(np.mean(errors_after**2)))
+    report.per_run_after_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, evals[r][1])}
+    report.residual_after = {r: evals[r][0] for r in rails}
     for rail in steady:
         for g in _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db):
             if g.kind != "single" and g.strength_db >= cfg.line_strength_db:
                 key = (g.kind, g.family, round(g.order or g.frequency_hz, 2))
                 seen.setdefault(key, g)
-    report["unexplained"] = [g.to_json() for g in sorted(seen.values(), key=lambda g: -g.strength_db * len(g.lines))]
-    report["fitted"]["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
-    report["fitted"]["effects"] = sorted(current.effects)
-    report["fitted"]["effect_params"] = {k: float(getattr(current.effect_params, k))
+    report.unexplained = [g.to_json() for g in sorted(seen.values(), key=lambda g: -g.strength_db * len(g.lines))]
+    report.fitted["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
+    report.fitted["effects"] = sorted(current.effects)
+    report.fitted["effect_params"] = {k: float(getattr(current.effect_params, k))
                                          for k in _effect_fields(current.effects)}
-    report["data"] = data
-    report["timings_s"] = timings
+    report.data = data
+    report.timings_s = timings
     return report
 
 
@@ -420,34 +422,21 @@ def _candidate_from_json(doc: dict) -> Candidate:
                                "span": tuple(doc["span"])}))
 
 
-def _record_decisions(report: dict, decisions: list[dict]) -> None:
+def _record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
     """Add each effect's last decision to the report's ``effects`` (added) or ``rejected``."""
     last = {d["name"]: d for d in decisions}
     for d in last.values():
-        (report["effects"] if d["accepted"] else report["rejected"]).append(
+        (report.effects if d["accepted"] else report.rejected).append(
             {k: d[k] for k in ("name", "params", "evidence", "criterion_gain")})
 
 
 def _material_json(diag) -> dict:
-    """What the close loop keeps of a :class:`fitting.material_effects.MaterialDiagnosis` (JSON-able)."""
-    floats = lambda obj: {f.name: float(getattr(obj, f.name)) for f in dataclasses.fields(obj)}  # noqa: E731
-    keep = ("name", "params", "evidence", "criterion_gain", "accepted")
-    return {"material_SI": floats(diag.params), "enabled": list(diag.effects),
-            "effect_params_SI": floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
+    """What the close loop keeps of a :class:`fitting.material.MaterialDiagnosis` (JSON-able)."""
+    return {"material_SI": field_floats(diag.params), "enabled": list(diag.effects),
+            "effect_params_SI": field_floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
             "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
-            "decisions": [{k: d[k] for k in keep} | {"params": _prefixed(d["name"], d["params"])}
-                          for d in diag.decisions]}
-
-
-def _prefixed(effect: str, params: dict) -> dict:
-    """The material phase's parameter names as EffectParams fields: k_N_per_m → maxwell2_k_N_per_m."""
-    flat = {}
-    for k, v in params.items():
-        if isinstance(v, dict):  # {effect: {name: value}}
-            flat |= _prefixed(k, v)
-        else:
-            flat[k if k.startswith(effect) else f"{effect}_{k}"] = float(v)
-    return flat
+            "decisions": [{"name": d.name, "params": d.params, "evidence": d.evidence,
+                           "criterion_gain": d.criterion_gain, "accepted": d.accepted} for d in diag.decisions]}
 
 
 def _effect_fields(effects) -> list[str]:
@@ -456,9 +445,13 @@ def _effect_fields(effects) -> list[str]:
     return [f for e in sorted(effects) for f in EFFECT_FIELDS[e]]
 
 
-def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg: CloseLoopConfig, state_dir,
-                   progress) -> dict:
-    """Fit one candidate on the steady-sliding rails' runs; the decision record."""
+def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg: CloseLoopConfig,
+                   state: ResumeState, number: int, progress) -> dict:
+    """Fit one candidate on the steady-sliding rails' runs; the decision record.
+
+    The fits' progress is kept in ``state`` under a key of the decision's ``number``, the candidate
+    and the rail, so a candidate tried again on an extended model starts afresh.
+    """
     rss0 = rss1 = 0.0
     n_bins = 0
     err0, err1 = [], []
@@ -473,13 +466,13 @@ def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg
         r0, n = _rss(d, base_psd)
         sim = RailSimulator(model, d, spec, np.concatenate([cand.starts * 3.0, cand.starts / 3.0]))
         label = f"fit {cand.name} on rail {rail}"
+        key = f"effect:{number}:{cand.name}:{rail}"
         if cand.slow_runs:
             theta, _, _ = grid_search(sim, cand.starts[0], span=np.asarray(cand.span), points=7, rounds=3,
-                                      progress=progress, label=label)
+                                      progress=progress, label=label, state=state, key=key)
         else:
-            state_file = None if state_dir is None else state_dir / f".effect_{cand.name}_{rail}_state.json"
-            theta = levenberg_marquardt(sim, cand.starts, iterations=cfg.effect_iterations,
-                                        state_file=state_file, progress=progress, label=label).theta
+            theta = descend(sim, cand.starts, iterations=cfg.effect_iterations, state=state, key=key,
+                            progress=progress, label=label).theta
         psd = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
         r1, _ = _rss(d, psd)
         rss0, rss1, n_bins = rss0 + r0, rss1 + r1, n_bins + n
@@ -489,12 +482,13 @@ def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg
     # one parameter set for all rails: the rail with most runs decides (effects are of the drive and chain)
     rail = max(fitted, key=lambda r: len(data[r].runs))
     values = dict(zip(cand.unknowns, (float(x) for x in fitted[rail]))) | cand.held
-    gain = bic(rss0, n_bins, 0) - bic(rss1, n_bins, len(cand.unknowns))
+    gain = spectral_bic(rss0, n_bins, 0) - spectral_bic(rss1, n_bins, len(cand.unknowns))
     e0, e1 = float(np.sqrt(np.mean(np.square(err0)))), float(np.sqrt(np.mean(np.square(err1))))
-    accepted = gain > cfg.min_bic_gain and e1 < (1.0 - cfg.min_error_drop) * e0
+    rule = cfg.selection
+    accepted = rule.accepts(gain, e0, e1)
     verdict = "added" if accepted else "not added"
     evidence = (f"{cand.evidence}; fitted: spectral error of the fitted runs {e0:.2f} → {e1:.2f} dB, "
-                f"BIC gain {gain:.1f} (threshold {cfg.min_bic_gain:g}, and ≥ {100 * cfg.min_error_drop:g} % "
+                f"BIC gain {gain:.1f} (threshold {rule.min_bic_gain:g}, and ≥ {100 * rule.min_error_drop:g} % "
                 f"lower error) — {verdict}")
     return {"name": cand.name, "params": _with_units(values), "params_SI": values, "evidence": evidence,
             "criterion_gain": float(gain), "accepted": bool(accepted), "error_before_db": e0, "error_after_db": e1}
