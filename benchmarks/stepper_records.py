@@ -5,8 +5,10 @@
 
 Cases (float64 unless named f32): the full model (N = 540) in both state layouts
 (B = 2: (variants, links); B = 16: (links, variants)) with force and speed fields
-and the energy account; a 54-segment model with a brake section on rail B and
-every effect switched on; and a 20 s float32 run of the full model whose band
+and the energy account; a 54-segment model with a brake section on rail A and
+every effect switched on (not rail B: its 0.12 m/s run sticks and slips, and a
+relative change of 1e-14 in its speed moves its record by 2e-5, so it cannot
+test equality to 1e-9); and a 20 s float32 run of the full model whose band
 levels (dB) are compared. ``compare`` prints the largest relative difference
 of every channel (scaled by the channel's largest magnitude) and the largest
 band-level difference, and exits non-zero beyond 1e-9 (float64) or 0.1 dB.
@@ -65,7 +67,7 @@ def records() -> dict[str, np.ndarray]:
     layout[0] = Section("straight", "return", 3.0)
     layout.insert(1, Section("brake", "return", 0.6354, force_N=20.0))
     braked = build_model(dataclasses.replace(rig, layout=tuple(layout)), 10)
-    pb = dataclasses.replace(_batch(load_params().for_run(0.22, 50.0, "B", 12), [0.22, 0.12], [50.0, 0.0],
+    pb = dataclasses.replace(_batch(load_params().for_run(0.22, 50.0, "A", 12), [0.22, 0.12], [50.0, 0.0],
                                     [12.0, 12.0]), effects=EFFECTS_ON)
     out |= _arrays("brake_effects", run_model(braked, pb, 1.2, float64=True, field_every=10,
                                               effects=frozenset(ALL_EFFECTS), progress=False))

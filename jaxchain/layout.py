@@ -95,14 +95,19 @@ def section_properties(field: LayoutField, s) -> dict[str, jnp.ndarray]:
     """The blended properties at loop positions ``s`` (m, in [0, L), any shape).
 
     Returns a dict {property name: array shaped like ``s``}; properties that are
-    zero everywhere come back as a scalar 0.
+    zero everywhere come back as a scalar 0.  A unit jump (most are: rail,
+    goods and drive are 0/1 memberships) costs one add, not a multiply-add.
     """
     steps = [blend_step(field, s - c) for c in field.boundaries_m]
     out = {}
     for k, name in enumerate(PROPERTIES):
         value = field.base[k]
         for step, jump in zip(steps, field.jumps[:, k]):
-            if jump != 0.0:
+            if jump == 1.0:
+                value = value + step
+            elif jump == -1.0:
+                value = value - step
+            elif jump != 0.0:
                 value = value + float(jump) * step
         out[name] = value
     return out

@@ -10,9 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .friction import friction_coefficient, load_friction, load_per_metre, normal_force
 from .layout import section_properties
 from .material import COMPRESSION_RAMP_M, COMPRESSION_TANGENT, tangent_scale
-from .model import GRAVITY_M_S2, ChainModel
+from .model import ChainModel
 from .params import ModelParams, check_finite_params
 
 STEP_SAFETY = 0.9
@@ -60,10 +61,10 @@ def steady_states(model: ChainModel, p: ModelParams, iterations: int = 60) -> di
     s = (np.arange(n) + 0.5) * P  # segment centres from the outlet
     bc = {k: np.broadcast_to(np.asarray(v, float), s.shape)
           for k, v in section_properties(model.layout, jnp.asarray(s)).items()}
-    load_per_m = q.run.load_kg * GRAVITY_M_S2 / model.rig.carry_length_m
+    load_term = load_friction(q.friction, load_per_metre(q.run.load_kg, model.rig.carry_length_m))
     mass = model.mass_kg + bc["goods"][:, None] * (q.run.load_kg * model.goods_per_kg_load)[None, :]
-    mu = q.friction.mu0 + q.friction.G_s_per_m * q.run.speed_m_s + q.friction.H_m_per_N * load_per_m
-    weight = bc["rail"][:, None] * mass * GRAVITY_M_S2
+    mu = friction_coefficient(q.friction, q.run.speed_m_s, load_term)
+    rail = bc["rail"][:, None]
     held = bc["drive"] > 0.5
     p1 = q.material.p1_N_per_m * q.stiffness_scale
     p4 = q.material.p4_per_m * q.stiffness_scale
@@ -74,8 +75,8 @@ def steady_states(model: ChainModel, p: ModelParams, iterations: int = 60) -> di
         for i in range(n):
             j = (i + 1) % n  # segment i+1 adds its friction to element i
             if not held[j]:
-                pressing = np.maximum(prev, 0.0)
-                prev = prev + mu * (weight[j] + bc["slide_curvature_per_m"][j] * P * pressing) \
+                pressing = np.maximum(prev, 0.0)  # T̄⁺ of two equal neighbours, quasi-statically
+                prev = prev + mu * normal_force(rail[j], mass[j], bc["slide_curvature_per_m"][j], P, pressing) \
                     + bc["brake_N_per_m"][j] * P
             f[i] = prev
         return f

@@ -54,26 +54,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .friction import friction_force, load_per_metre, normal_force, pressing_force, slip
 from .layout import section_properties
 from .linear import _batched_params, steady_states
 from .material import elastic_strain, tangent_scale, zener_coefficients
-from .model import FRICTION_REG_SPEED_M_S, GRAVITY_M_S2, ChainModel
+from .model import ChainModel
 from .params import ModelParams
 from .stepper import scaled_material
 
 __all__ = ["bisect_sign_change", "critical_gradient", "critical_gradients", "eigenvalues", "friction_force",
            "growth_rate", "growth_rates", "jacobian", "modal_frequencies", "single_threaded_blas",
            "stability_eigenvalues", "vibration_growth_rates"]
-
-
-def friction_force(v, normal, mu0, G, H, load_per_m):
-    """Regularised sliding friction −μ(|v|, w)·N·tanh(v/v_ε), μ = μ0 + G|v| + H w (MODEL.md 3), N.
-
-    The same law as the stepper's; ∂/∂v = −G·N·tanh(v/v_ε) − μ·N·sech²(v/v_ε)/v_ε,
-    i.e. −G·N for |v| ≫ v_ε: a negative damper when G < 0.
-    """
-    mu = mu0 + G * jnp.abs(v) + H * load_per_m
-    return -mu * normal * jnp.tanh(v / FRICTION_REG_SPEED_M_S)
 
 
 def _frozen_layout(model: ChainModel, positions_m: np.ndarray) -> dict[str, np.ndarray]:
@@ -93,13 +84,12 @@ def _rhs(model: ChainModel, x, q: ModelParams, st: dict, bc: dict):
     k1, k2, d2 = zener_coefficients(force, scaled_material(q))
     force_rate = k2 / d2 * (k1 * elastic_strain(dq) - force) + (k1 + k2) * tangent_scale(dq) * dq_rate
     force_prev = jnp.take(force, prv)
-    pressing = jnp.maximum(0.5 * (force_prev + force), 0.0)
     mass = st["mass_kg"]
-    normal = bc["rail"] * mass * GRAVITY_M_S2 + bc["slide_curvature_per_m"] * P * pressing
+    normal = normal_force(bc["rail"], mass, bc["slide_curvature_per_m"], P, pressing_force(force_prev, force))
     fr = q.friction
-    load_per_m = q.run.load_kg * GRAVITY_M_S2 / model.rig.carry_length_m
+    load_per_m = load_per_metre(q.run.load_kg, model.rig.carry_length_m)
     friction = friction_force(v, normal, fr.mu0, fr.G_s_per_m, fr.H_m_per_N, load_per_m)
-    friction = friction - bc["brake_N_per_m"] * P * jnp.tanh(v / FRICTION_REG_SPEED_M_S)
+    friction = friction - bc["brake_N_per_m"] * P * slip(v)
     drive = -bc["drive"] * K * (q.drive.k_D_N_per_m * du + q.drive.c_D_Ns_per_m * dv)
     accel = (force - force_prev + friction + drive) / mass
     return jnp.concatenate([dv, accel, force_rate])

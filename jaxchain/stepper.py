@@ -30,9 +30,17 @@ import numpy as np
 
 from .drive import polygon_motion, reference_speed, reference_travel
 from .effects import check_effects, drive_motion, impact_force, stribeck_rise
+from .friction import (
+    friction_coefficient,
+    load_friction,
+    load_per_metre,
+    normal_force,
+    pressing_force,
+    regularised_friction,
+)
 from .layout import section_properties
 from .material import SERIES_LIMIT, elastic_strain, maxwell_arm_step, stiffening_k1, zener_step
-from .model import FRICTION_REG_SPEED_M_S, GRAVITY_M_S2, ChainModel
+from .model import ChainModel
 from .params import ModelParams, ZenerParams
 from .sensor import filter_step, logger_filter
 
@@ -131,6 +139,51 @@ class _Loads(NamedTuple):
     drive_damping: jax.Array
 
 
+class VariantTerms(NamedTuple):
+    """What a step needs of each variant alone, shaped like the parameter leaves ((B,), (B, 1) or scalars).
+
+    Computed apart from the per-link work (:func:`variant_constants` once per run,
+    :func:`drive_terms` for all steps of a sample at once), so that the compiled
+    step does not evaluate, say, the polygon effect's sine for every link.
+    """
+
+    material: ZenerParams    # the material law with the stiffness variant applied
+    load_term: jax.Array     # H·w of the friction coefficient
+    goods_kg: jax.Array      # goods mass on a carry-strand segment, kg
+    k_drive: jax.Array       # K·k_D, N/m
+    c_drive: jax.Array       # K·c_D, N·s/m
+
+
+class DriveTerms(NamedTuple):
+    """The rigid reference motion and the sprocket's imposed motion at a time t (per variant)."""
+
+    travel: jax.Array        # X_ref(t), m
+    offset: jax.Array        # tooth position δ minus X_ref, with the drive effects, m
+    speed: jax.Array         # v_c, with the drive effects, m/s
+    impact: jax.Array        # the meshing_impact effect's force, N (0 when off)
+    ref_speed_mid: jax.Array  # reference speed at t + h/2, m/s
+
+
+def variant_constants(model: ChainModel, p: ModelParams) -> VariantTerms:
+    """The per-variant constants of a run."""
+    K = model.segment_links
+    load_term = load_friction(p.friction, load_per_metre(p.run.load_kg, model.rig.carry_length_m))
+    return VariantTerms(scaled_material(p), load_term, p.run.load_kg * model.goods_per_kg_load,
+                        K * p.drive.k_D_N_per_m, K * p.drive.c_D_Ns_per_m)
+
+
+def drive_terms(model: ChainModel, p: ModelParams, t, h: float, effects: frozenset[str] = frozenset()) -> DriveTerms:
+    """The drive's per-variant terms at times t (s; any shape broadcasting against the leaves)."""
+    run = p.run
+    offset, v_c = polygon_motion(t, run.speed_m_s, model.rig.pitch_m, run.teeth)
+    extra_offset, extra_speed = drive_motion(effects, p.effects, t, run.speed_m_s, model.rig.pitch_m, run.teeth)
+    travel = reference_travel(t, run.speed_m_s)
+    impact = (impact_force(p.effects, t, run.speed_m_s, model.rig.pitch_m) if "meshing_impact" in effects
+              else jnp.zeros_like(travel))
+    return DriveTerms(travel, offset + extra_offset, v_c + extra_speed, impact,
+                      reference_speed(t + 0.5 * h, run.speed_m_s))
+
+
 def wrap(x, period):
     """x mod period for period > 0 (floor-based: ``jnp.mod`` lowers to a slow scalar fmod on CPU)."""
     return x - period * jnp.floor(x / period)
@@ -142,58 +195,48 @@ def per_link(values: np.ndarray, link_axis: int, dtype):
     return v[:, None] if link_axis == 0 else v[None, :]
 
 
-def segment_loads(model: ChainModel, p: ModelParams, t, u, v, force, link_axis: int = 0,
-                  effects: frozenset[str] = frozenset()) -> _Loads:
-    """Forces on every segment at time t for displacements u, speeds v, element forces F.
+def segment_loads(model: ChainModel, p: ModelParams, c: VariantTerms, d: DriveTerms, u, v, force,
+                  link_axis: int = 0, effects: frozenset[str] = frozenset()) -> _Loads:
+    """Forces on every segment for displacements u, speeds v, element forces F, with the variants' terms c, d.
 
     Parameter leaves broadcast against the state: shape (B,) for link_axis 0, (B, 1) for 1.
     """
-    run = p.run
-    L, P, K = model.length_m, model.pitch_m, model.segment_links
+    L, P = model.length_m, model.pitch_m
     s0 = per_link(model.initial_position_m, link_axis, u.dtype)
-    s = wrap(s0 + reference_travel(t, run.speed_m_s) + u, L)
+    s = wrap(s0 + d.travel + u, L)
     bc = section_properties(model.layout, s)
-    load_per_m = run.load_kg * GRAVITY_M_S2 / model.rig.carry_length_m
-    mass = model.mass_kg + bc["goods"] * (run.load_kg * model.goods_per_kg_load)
+    mass = model.mass_kg + bc["goods"] * c.goods_kg
     force_prev = jnp.take(force, model.prev_index, axis=link_axis)
-    pressing = jnp.maximum(0.5 * (force_prev + force), 0.0)
-    normal = bc["rail"] * mass * GRAVITY_M_S2 + bc["slide_curvature_per_m"] * P * pressing
-    fr = p.friction
-    mu = fr.mu0 + fr.G_s_per_m * jnp.abs(v) + fr.H_m_per_N * load_per_m
+    normal = normal_force(bc["rail"], mass, bc["slide_curvature_per_m"], P, pressing_force(force_prev, force))
+    mu = friction_coefficient(p.friction, v, c.load_term)
     if "stribeck" in effects:
         mu = mu + stribeck_rise(p.effects, v)
-    slip = jnp.tanh(v / FRICTION_REG_SPEED_M_S)
     resist = mu * normal
     if model.layout.has_brake:
         resist = resist + bc["brake_N_per_m"] * P
-    friction = -resist * slip
-    friction_damping = resist * (1.0 - slip * slip) / FRICTION_REG_SPEED_M_S
-    offset, v_c = polygon_motion(t, run.speed_m_s, model.rig.pitch_m, run.teeth)
-    extra_offset, extra_speed = drive_motion(effects, p.effects, t, run.speed_m_s, model.rig.pitch_m, run.teeth)
-    k_drive = bc["drive"] * (K * p.drive.k_D_N_per_m)
-    c_drive = bc["drive"] * (K * p.drive.c_D_Ns_per_m)
-    drive = k_drive * (offset + extra_offset - u) + c_drive * (v_c + extra_speed - v)
+    friction, friction_damping = regularised_friction(resist, v)
+    k_drive = bc["drive"] * c.k_drive
+    c_drive = bc["drive"] * c.c_drive
+    drive = k_drive * (d.offset - u) + c_drive * (d.speed - v)
     if "meshing_impact" in effects:  # on the held links, in proportion to how firmly each is held
         held = bc["drive"] / jnp.sum(bc["drive"], axis=link_axis, keepdims=True)
-        drive = drive + held * impact_force(p.effects, t, run.speed_m_s, model.rig.pitch_m)
+        drive = drive + held * d.impact
     total = force - force_prev + friction + drive
     return _Loads(mass, total, friction_damping + c_drive, friction, friction_damping, drive, c_drive)
 
 
-def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelParams,
-               state: ChainState) -> ChainState:
-    """Advance B variants by one step of cfg.dt_s."""
+def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelParams, c: VariantTerms,
+               d: DriveTerms, state: ChainState) -> ChainState:
+    """Advance B variants by one step of cfg.dt_s; ``d``: the drive terms at the step's start."""
     h = cfg.dt_s
-    dtype = state.u.dtype
-    t = state.step.astype(dtype) * h
     ax = cfg.link_axis
-    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax, cfg.effects)
+    loads = segment_loads(model, p, c, d, state.u, state.v, state.force, ax, cfg.effects)
     dv = h * loads.force / (loads.mass + h * loads.damping)
     v_new = state.v + dv
-    u_new = state.u + h * (v_new - reference_speed(t + 0.5 * h, p.run.speed_m_s))
+    u_new = state.u + h * (v_new - d.ref_speed_mid)
     dq = (jnp.take(u_new, model.next_index, axis=ax) - u_new) / model.segment_links
     strain_new = elastic_strain(dq)
-    mat = scaled_material(p)
+    mat = c.material
     fx = p.effects
     k1_extra = stiffening_k1(dq, fx.stiffening_p6_N_per_m2) if "stiffening" in cfg.effects else 0.0
     if "maxwell2" in cfg.effects:  # the element force is the Zener solid's plus the second arm's
@@ -219,12 +262,17 @@ def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelP
                       state.first_bad, state.bad_link, work, arm2)
 
 
+def _state_time(state: ChainState, h: float):
+    return state.step.astype(state.u.dtype) * h
+
+
 def record(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0,
            effects: frozenset[str] = frozenset()) -> dict[str, jax.Array]:
     """Sensor-rate outputs of a state, each shape (B,)."""
-    t = state.step.astype(state.u.dtype) * h
+    t = _state_time(state, h)
     ax = link_axis
-    loads = segment_loads(model, p, t, state.u, state.v, state.force, ax, effects)
+    loads = segment_loads(model, p, variant_constants(model, p), drive_terms(model, p, t, h, effects), state.u,
+                          state.v, state.force, ax, effects)
     # tractive force entering the drive: the element one blend width ahead of the
     # inlet (outside the held links), interpolated between its two neighbours
     P, n = model.pitch_m, model.segments
@@ -258,8 +306,9 @@ def _check_finite(state: ChainState, sample, link_axis: int) -> ChainState:
 
 def energies(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0) -> dict[str, jax.Array]:
     """Kinetic and elastic energy of a state, J, each (B,) (elastic: exact for p4 = p5 = 0)."""
-    t = state.step.astype(state.u.dtype) * h
-    mass = segment_loads(model, p, t, state.u, state.v, state.force, link_axis).mass
+    t = _state_time(state, h)
+    mass = segment_loads(model, p, variant_constants(model, p), drive_terms(model, p, t, h), state.u, state.v,
+                         state.force, link_axis).mass
     mat = scaled_material(p)
     k1 = mat.p1_N_per_m + mat.p4_per_m * jnp.maximum(state.force, 0.0)
     f_maxwell = state.force - k1 * state.strain
@@ -283,12 +332,17 @@ def advance(model: ChainModel, cfg: StepperConfig, p: ModelParams, state: ChainS
     """
     sos = logger_filter(model.rig.sample_rate_hz, cfg.dt_s)
     h, M = cfg.dt_s, cfg.steps_per_sample
+    c = variant_constants(model, p)
+    leaf_ndim = max(jnp.ndim(x) for x in jax.tree_util.tree_leaves(p))
 
-    def one_step(st, _):
-        return chain_step(model, cfg, sos, p, st), None
+    def one_step(st, d):
+        return chain_step(model, cfg, sos, p, c, d, st), None
 
     def one_sample(st, k):
-        st, _ = jax.lax.scan(one_step, st, None, length=M)
+        # the drive terms of the sample's M steps at once: a scan input, not fused into the per-link work
+        t = (st.step + jnp.arange(M, dtype=st.step.dtype)).astype(st.u.dtype) * h
+        d = drive_terms(model, p, jnp.reshape(t, (M,) + (1,) * leaf_ndim), h, cfg.effects)
+        st, _ = jax.lax.scan(one_step, st, d)
         st = _check_finite(st, k + 1, cfg.link_axis)
         return st, record(model, p, st, h, cfg.link_axis, cfg.effects)
 
