@@ -150,7 +150,7 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     from .engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
     from .sensor import logger_filter
     from .simulate import broadcast_params
-    from .stepper import StepperConfig, advance, initial_state
+    from .stepper import StepperConfig, advance, initial_state, relaxation_is_small
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     n = model.segments
@@ -178,14 +178,15 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     mesh = variant_mesh()
     ndev = len(mesh.devices.ravel())
     chunk, chunks = chunk_layout(B, DEFAULT_CHUNK, ndev)
-    cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0)
+    small = relaxation_is_small(p, h)  # as simulate, ensemble and the fits run it
+    cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=small)
     sharding = NamedSharding(mesh, PartitionSpec("variants"))
     pc = jax.device_put(to_chunks(p, chunk, chunks, dtype), sharding)
     sc = jax.device_put(initial_chunks(model, chunk, chunks, sections, dtype), sharding)
     runners.append(runner(chunked_advance(model, cfg, blocks, mesh), (pc, sc, k0),
                           f"chunked_advance ({chunks}x{chunk} on {ndev} devices)"))
     if B == 1:
-        cfg1 = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=1)
+        cfg1 = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=1, small_relaxation=small)
         fn1 = jax.jit(lambda p_, s_, k: advance(model, cfg1, p_, s_, k, blocks))
         runners.append(runner(fn1, (broadcast_params(p, 1, dtype, 1), initial_state(model, 1, sections, dtype, 1),
                                     k0), "advance (link_axis=1, one device)"))
