@@ -18,8 +18,9 @@ Numba: the first call, which loads a cached kernel when there is one).  The
 variants differ in speed (0.10–0.30 m/s) and load (0–60 kg) on rail A.
 
 The JAX side wants one CPU device per core: the ``bench`` command sets
-``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` before JAX starts
-its CPU backend, unless XLA_FLAGS already names a device count.
+``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` (and, on AVX-512,
+``--xla_cpu_prefer_vector_width=512``) before JAX starts its CPU backend,
+unless XLA_FLAGS already names a device count.
 """
 
 from __future__ import annotations
@@ -45,10 +46,21 @@ def _host_device_flag() -> str:
     return f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
 
 
+def _has_avx512() -> bool:
+    try:
+        return "avx512f" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
 def ensure_host_devices() -> bool:
     """Ask XLA for one CPU device per core (XLA_FLAGS), if JAX's backend has not started yet.
 
-    Returns True when the flag is (now) in effect for this process's CPU backend.
+    On an AVX-512 CPU it also asks for 512-bit vectors (``--xla_cpu_prefer_vector_width=512``;
+    XLA's default is 256): the stepper's per-link arithmetic, variants innermost, ran
+    1.26x faster per core with them. Flags already in XLA_FLAGS are left as they are.
+
+    Returns True when the device count is (now) in effect for this process's CPU backend.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags:
@@ -60,7 +72,10 @@ def ensure_host_devices() -> bool:
             return False  # too late: the CPU backend exists already
     except (ImportError, AttributeError):  # pragma: no cover - private API moved
         pass
-    os.environ["XLA_FLAGS"] = (flags + " " + _host_device_flag()).strip()
+    extra = [_host_device_flag()]
+    if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
+        extra.append("--xla_cpu_prefer_vector_width=512")
+    os.environ["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
     return True
 
 
@@ -353,7 +368,7 @@ def register(subparsers) -> None:
                     "side by side with a vectorised NumPy and a compiled Numba reference of the same model "
                     "(medians of repeats; compile times apart). Before JAX starts it sets XLA_FLAGS="
                     f"--xla_force_host_platform_device_count=<cores> (one JAX CPU device per core: {os.cpu_count()} "
-                    "here) "
+                    "here; on AVX-512 also --xla_cpu_prefer_vector_width=512) "
                     "unless XLA_FLAGS already names a device count. Run it on an idle machine.")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results as JSON")
     p.add_argument("--quick", action="store_true",
