@@ -162,7 +162,7 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     import jax.numpy as jnp
     from jax.sharding import NamedSharding, PartitionSpec
 
-    from .engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
+    from .engine import chunk_layout, chunked_advance, initial_chunks, platform_chunk, to_chunks, variant_mesh
     from .sensor import logger_filter
     from .simulate import broadcast_params
     from .stepper import StepperConfig, advance, initial_state, relaxation_is_small
@@ -192,7 +192,7 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     k0 = jnp.asarray(0, jnp.int32)
     mesh = variant_mesh()
     ndev = len(mesh.devices.ravel())
-    chunk, chunks = chunk_layout(B, DEFAULT_CHUNK, ndev)
+    chunk, chunks = chunk_layout(B, platform_chunk(B, ndev), ndev)
     small = relaxation_is_small(p, h)  # as simulate, ensemble and the fits run it
     cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=small)
     sharding = NamedSharding(mesh, PartitionSpec("variants"))
@@ -377,6 +377,7 @@ def register(subparsers) -> None:
     p.add_argument("--repeats", type=int, default=None, help="measurements per figure (default 5; quick: 3)")
     p.add_argument("--min-time", type=float, default=None, help="seconds per measurement (default 0.5; quick: 0.25)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy reference")
+    p.add_argument("--no-numba", action="store_true", help="skip the Numba reference (e.g. on a GPU machine)")
     p.add_argument("--numba-tanh", choices=("rational", "exp"), default="rational",
                    help="the Numba kernel's tanh: rational (float32 accuracy, default) or exp (float64 accuracy)")
     p.add_argument("--cases", default=None, metavar="BxN,...",
@@ -404,7 +405,7 @@ def _bench(args) -> int:
     load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
     rows = run_benchmark(cases, float64=args.float64, repeats=repeats, min_time_s=min_time,
-                         numpy=not args.no_numpy, numba_tanh=args.numba_tanh,
+                         numpy=not args.no_numpy, numba=not args.no_numba, numba_tanh=args.numba_tanh,
                          log=lambda *a: print(*a, file=sys.stderr, flush=True))
     info = machine_info()
     info["load_avg_start"] = load_start

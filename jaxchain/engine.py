@@ -27,6 +27,14 @@ except ImportError:  # pragma: no cover - older jax
     from jax.experimental.shard_map import shard_map as _shard_map
 
 DEFAULT_CHUNK = 64
+"""Variants per chunk on a CPU: the state of a (540, 64) chunk stays in L2 (32 and 128 ran slower)."""
+
+
+def platform_chunk(batch: int, n_devices: int, platform: str | None = None) -> int:
+    """Variants per chunk for the platform: DEFAULT_CHUNK on a CPU; on a GPU all of a device's variants at
+    once (a GPU wants the widest arrays; chunks one after another would leave it idle)."""
+    platform = platform or jax.default_backend()
+    return DEFAULT_CHUNK if platform == "cpu" else max(1, -(-batch // n_devices))
 
 
 def variant_mesh(devices=None) -> Mesh:

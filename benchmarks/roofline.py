@@ -1,0 +1,179 @@
+"""Roofline of the JAX stepper: flops and bytes per link-step, this machine's peaks, the fraction reached.
+
+    python benchmarks/roofline.py [--batch 1024] [--float64]
+
+1. Work per link-step, two ways, for one step of a (540, 64) chunk (the full
+   model, jaxchain bench's variants): XLA's cost analysis of the compiled step
+   (flops, transcendentals, bytes accessed), and a count by hand from the
+   jaxpr — every element-wise arithmetic primitive on a (links, variants)
+   array counts one per element (select, comparisons, max/min, abs and floor
+   included; tanh as one transcendental).
+2. Peaks, measured as PERF.md did: float32 (or float64) arithmetic — a jitted
+   chain of independent multiply-adds on an L1-resident array on every CPU
+   device at once, 2 flops each; and copy bandwidth — NumPy copying a 256 MB
+   array (bytes read + written per second).
+3. The stepper's rate (chunked_advance, B variants, one device per core) and
+   the fraction of the arithmetic peak it reaches: rate × flops per link-step
+   / peak, and the bandwidth it uses: rate × bytes per link-step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import statistics
+import time
+
+import numpy as np
+
+from jaxchain.bench import ensure_host_devices
+
+ELEMENTWISE = {"add", "sub", "mul", "div", "max", "min", "abs", "neg", "floor", "select_n", "lt", "le", "gt",
+               "ge", "eq", "ne", "clamp", "integer_pow", "square", "sign", "and", "or", "not", "is_finite"}
+
+
+def _count(jaxpr, shape, counts):
+    for eqn in jaxpr.eqns:
+        for sub in eqn.params.values():  # pjit / custom_jvp bodies
+            inner = getattr(sub, "jaxpr", None)
+            if inner is not None and hasattr(inner, "eqns"):
+                _count(inner, shape, counts)
+        name = eqn.primitive.name
+        out = eqn.outvars[0].aval if eqn.outvars else None
+        if out is None or getattr(out, "shape", None) != shape:
+            continue
+        if name in ELEMENTWISE:
+            counts[name] += 2 if name == "integer_pow" and eqn.params.get("y") == 3 else 1
+        elif name in ("tanh", "exp", "expm1", "log", "sin", "cos"):
+            counts["transcendental:" + name] += 1
+
+
+def step_costs(dtype_name: str) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxchain import build_model, load_rig
+    from jaxchain.bench import variant_params
+    from jaxchain.sensor import logger_filter
+    from jaxchain.simulate import broadcast_params, choose_time_step
+    from jaxchain.stepper import (
+        StepperConfig,
+        chain_step,
+        drive_terms,
+        initial_state,
+        relaxation_is_small,
+        variant_constants,
+    )
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    model = build_model(load_rig(), 1)
+    B, n = 64, model.segments
+    p = variant_params(B)
+    h, M, _ = choose_time_step(model, p)
+    cfg = StepperConfig(dt_s=h, steps_per_sample=M, small_relaxation=relaxation_is_small(p, h))
+    sos = logger_filter(model.rig.sample_rate_hz, h)
+    pb = broadcast_params(p, B, dtype)
+    st = initial_state(model, B, sos.shape[0], dtype)
+
+    def step(p_, s_):
+        d = drive_terms(model, p_, s_.step.astype(dtype) * h, h)
+        return chain_step(model, cfg, sos, p_, variant_constants(model, p_), d, s_)
+
+    compiled = jax.jit(step).lower(pb, st).compile()
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, list) else ca
+    counts: collections.Counter = collections.Counter()
+    _count(jax.make_jaxpr(step)(pb, st).jaxpr, (n, B), counts)
+    arith = sum(v for k, v in counts.items() if not k.startswith("transcendental"))
+    per = 1.0 / (n * B)
+    return {"xla_flops": ca.get("flops", 0.0) * per, "xla_transcendentals": ca.get("transcendentals", 0.0) * per,
+            "xla_bytes": ca.get("bytes accessed", 0.0) * per, "jaxpr_ops": arith,
+            "jaxpr_transcendentals": sum(v for k, v in counts.items() if k.startswith("transcendental")),
+            "jaxpr_counts": dict(counts)}
+
+
+def arithmetic_peak(dtype_name: str, repeats: int = 5) -> float:
+    """flop/s of independent multiply-add chains on every CPU device (2 flops each)."""
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    devices = jax.devices()
+    chains, depth, width = 8, 64, 2048  # 8 independent chains per element, 64 deep, 8 kB per chain row
+
+    def kernel(x):
+        ys = [x * (1.0 + 1e-3 * k) for k in range(chains)]
+        for _ in range(depth):
+            ys = [y * 0.9990001 + 0.0001 for y in ys]
+        return sum(ys)
+
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("d",))
+    x = jax.device_put(jnp.ones((len(devices), width), dtype), NamedSharding(mesh, PartitionSpec("d")))
+    f = jax.jit(kernel)
+    jax.block_until_ready(f(x))
+    calls = 200
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            x = f(x) * 1e-30 + 1.0
+        jax.block_until_ready(x)
+        rates.append(calls * x.size * chains * depth * 2 / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def copy_bandwidth(repeats: int = 5) -> float:
+    """Bytes per second NumPy moves copying a 256 MB array (read + write)."""
+    a = np.ones(2**25, np.float64)
+    b = np.empty_like(a)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.copyto(b, a)
+        rates.append(2 * a.nbytes / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def stepper_rate(batch: int, float64: bool) -> float:
+    from jaxchain.bench import run_benchmark
+
+    row = run_benchmark(cases=((batch, 540),), float64=float64, repeats=3, min_time_s=0.5, numpy=False,
+                        numba=False, log=None)[0]
+    return row.jax_link_steps_per_s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--float64", action="store_true")
+    args = ap.parse_args()
+    ensure_host_devices()
+    import os
+
+    import jax
+
+    jax.config.update("jax_enable_x64", args.float64)
+    name = "float64" if args.float64 else "float32"
+    load0 = os.getloadavg()
+    costs = step_costs(name)
+    peak = arithmetic_peak(name)
+    bw = copy_bandwidth()
+    rate = stepper_rate(args.batch, args.float64)
+    flops = costs["jaxpr_ops"] + costs["jaxpr_transcendentals"]
+    print(f"{name}, {len(jax.devices())} devices, jax {jax.__version__}, load average {load0[0]:.2f} -> "
+          f"{os.getloadavg()[0]:.2f}")
+    print(f"per link-step: XLA cost analysis {costs['xla_flops']:.0f} flops + {costs['xla_transcendentals']:.1f} "
+          f"transcendentals, {costs['xla_bytes']:.0f} bytes; jaxpr {costs['jaxpr_ops']} element-wise ops + "
+          f"{costs['jaxpr_transcendentals']} transcendentals")
+    print(f"    jaxpr ops by primitive: {dict(sorted(costs['jaxpr_counts'].items(), key=lambda kv: -kv[1]))}")
+    print(f"peaks: {peak / 1e9:.0f} GFLOP/s ({name} multiply-add chains, all devices), copy {bw / 1e9:.1f} GB/s")
+    print(f"stepper (B = {args.batch}, N = 540): {rate:.3g} link-steps/s = {rate * flops / 1e9:.1f} GFLOP/s "
+          f"(jaxpr count; tanh as 1) = {100 * rate * flops / peak:.1f} % of the peak; "
+          f"XLA count {100 * rate * costs['xla_flops'] / peak:.1f} %; "
+          f"{rate * costs['xla_bytes'] / 1e9:.1f} GB/s of XLA's bytes ({100 * rate * costs['xla_bytes'] / bw:.0f} % "
+          "of the copy bandwidth)")
+
+
+if __name__ == "__main__":
+    main()
