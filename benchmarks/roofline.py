@@ -15,6 +15,10 @@
 3. The stepper's rate (chunked_advance, B variants, one device per core) and
    the fraction of the arithmetic peak it reaches: rate × flops per link-step
    / peak, and the bandwidth it uses: rate × bytes per link-step.
+
+Rates are given per wall second and per CPU-second × devices (what the wall
+rate would be with the cores to oneself); on a shared machine quote the
+fraction from the CPU-time rates, which the neighbours disturb far less.
 """
 
 from __future__ import annotations
@@ -92,15 +96,15 @@ def step_costs(dtype_name: str) -> dict:
             "jaxpr_counts": dict(counts)}
 
 
-def arithmetic_peak(dtype_name: str, repeats: int = 5) -> float:
-    """flop/s of independent multiply-add chains on every CPU device (2 flops each)."""
+def arithmetic_peak(dtype_name: str, repeats: int = 5) -> tuple[float, float]:
+    """flop/s (per wall second, per CPU-second × devices) of independent multiply-add chains on every device."""
     import jax
     import jax.numpy as jnp
     from jax.sharding import NamedSharding, PartitionSpec
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     devices = jax.devices()
-    chains, depth, width = 8, 64, 2048  # 8 independent chains per element, 64 deep, 8 kB per chain row
+    chains, depth, width = 8, 64, 2**16  # 8 independent chains per element, 64 deep; ~1 ms per call
 
     def kernel(x):
         ys = [x * (1.0 + 1e-3 * k) for k in range(chains)]
@@ -112,15 +116,17 @@ def arithmetic_peak(dtype_name: str, repeats: int = 5) -> float:
     x = jax.device_put(jnp.ones((len(devices), width), dtype), NamedSharding(mesh, PartitionSpec("d")))
     f = jax.jit(kernel)
     jax.block_until_ready(f(x))
-    calls = 200
-    rates = []
+    calls = 20
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(calls):
-            x = f(x) * 1e-30 + 1.0
+            x = f(x)
         jax.block_until_ready(x)
-        rates.append(calls * x.size * chains * depth * 2 / (time.perf_counter() - t0))
-    return statistics.median(rates)
+        work = calls * x.size * chains * depth * 2
+        wall.append(work / (time.perf_counter() - t0))
+        cpu.append(work / (time.process_time() - c0) * len(devices))
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def copy_bandwidth(repeats: int = 5) -> float:
@@ -135,12 +141,21 @@ def copy_bandwidth(repeats: int = 5) -> float:
     return statistics.median(rates)
 
 
-def stepper_rate(batch: int, float64: bool) -> float:
-    from jaxchain.bench import run_benchmark
+def stepper_rate(batch: int, dtype, repeats: int = 5) -> tuple[float, float]:
+    """Link-steps/s of chunked_advance (per wall second, per CPU-second × devices)."""
+    import jax
+    from bench_before_after import prepare  # benchmarks/ is this script's folder
 
-    row = run_benchmark(cases=((batch, 540),), float64=float64, repeats=3, min_time_s=0.5, numpy=False,
-                        numba=False, log=None)[0]
-    return row.jax_link_steps_per_s
+    import jaxchain
+
+    call, work = prepare(jaxchain, batch, 540, dtype, None, 2)
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        call()
+        wall.append(work / (time.perf_counter() - t0))
+        cpu.append(work / (time.process_time() - c0) * len(jax.devices()))
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main() -> None:
@@ -157,9 +172,9 @@ def main() -> None:
     name = "float64" if args.float64 else "float32"
     load0 = os.getloadavg()
     costs = step_costs(name)
-    peak = arithmetic_peak(name)
+    peak, peak_cpu = arithmetic_peak(name)
     bw = copy_bandwidth()
-    rate = stepper_rate(args.batch, args.float64)
+    rate, rate_cpu = stepper_rate(args.batch, jax.numpy.float64 if args.float64 else jax.numpy.float32)
     flops = costs["jaxpr_ops"] + costs["jaxpr_transcendentals"]
     print(f"{name}, {len(jax.devices())} devices, jax {jax.__version__}, load average {load0[0]:.2f} -> "
           f"{os.getloadavg()[0]:.2f}")
@@ -167,12 +182,12 @@ def main() -> None:
           f"transcendentals, {costs['xla_bytes']:.0f} bytes; jaxpr {costs['jaxpr_ops']} element-wise ops + "
           f"{costs['jaxpr_transcendentals']} transcendentals")
     print(f"    jaxpr ops by primitive: {dict(sorted(costs['jaxpr_counts'].items(), key=lambda kv: -kv[1]))}")
-    print(f"peaks: {peak / 1e9:.0f} GFLOP/s ({name} multiply-add chains, all devices), copy {bw / 1e9:.1f} GB/s")
-    print(f"stepper (B = {args.batch}, N = 540): {rate:.3g} link-steps/s = {rate * flops / 1e9:.1f} GFLOP/s "
-          f"(jaxpr count; tanh as 1) = {100 * rate * flops / peak:.1f} % of the peak; "
-          f"XLA count {100 * rate * costs['xla_flops'] / peak:.1f} %; "
-          f"{rate * costs['xla_bytes'] / 1e9:.1f} GB/s of XLA's bytes ({100 * rate * costs['xla_bytes'] / bw:.0f} % "
-          "of the copy bandwidth)")
+    print(f"peaks: {peak / 1e9:.0f} GFLOP/s wall, {peak_cpu / 1e9:.0f} GFLOP/s per CPU-second x devices "
+          f"({name} multiply-add chains, all devices); copy {bw / 1e9:.1f} GB/s (one thread)")
+    for label, r, pk in (("wall", rate, peak), ("CPU-time", rate_cpu, peak_cpu)):
+        print(f"stepper (B = {args.batch}, N = 540), {label}: {r:.3g} link-steps/s = {r * flops / 1e9:.1f} GFLOP/s "
+              f"(jaxpr count, tanh as 1) = {100 * r * flops / pk:.1f} % of the peak (XLA's count: "
+              f"{100 * r * costs['xla_flops'] / pk:.1f} %); {r * costs['xla_bytes'] / 1e9:.1f} GB/s of XLA's bytes")
 
 
 if __name__ == "__main__":
