@@ -65,6 +65,24 @@ def test_numpy_reference_matches_jax_stepper(numpy_run):
     assert np.all(rec["speed_m_s"][-1] > 0.1) and np.max(rec["force_N"]) > 50.0
 
 
+def test_numpy_reference_matches_full_model_laid_out_links_by_variants():
+    """The full model (540 links) with 16 variants, state (links, variants): the layout that ensembles, sweeps
+    and jaxchain bench run, and where the stepper takes each sample's drive terms as one (steps, variants) array."""
+    full = build_model(RIG, 1)
+    p = dataclasses.replace(load_params().for_run(0.22, 50.0, "A", 12),
+                            run=RunConditions(np.linspace(0.1, 0.3, 16), np.linspace(0.0, 60.0, 16), np.full(16, 12.0)))
+    with jax.enable_x64(True):
+        res = run_model(full, p, 0.1, float64=True, progress=False)
+    h, M, _ = choose_time_step(full, p)
+    ns = NumpyStepper(full, p, h, M, np.float64)
+    _, rec = ns.advance(ns.initial_state(), len(res.record) // 16 - 1)
+    df = res.record
+    for k in CHANNELS:
+        jax_values = np.stack([df[df.variant == b][k].to_numpy()[1:] for b in range(16)], axis=1)
+        assert rel_err(rec[k], jax_values) < 1e-9, k
+    assert np.max(np.abs(rec["drive_force_N"])) > 1.0  # the drive pulls: not a run at rest
+
+
 def test_numpy_reference_matches_jax_with_brake_and_falling_friction():
     """A brake section and rail B (μ falls with speed), the paths the default run does not take."""
     from jaxchain.rig import Section
