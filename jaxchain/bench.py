@@ -18,8 +18,9 @@ Numba: the first call, which loads a cached kernel when there is one).  The
 variants differ in speed (0.10–0.30 m/s) and load (0–60 kg) on rail A.
 
 The JAX side wants one CPU device per core: the ``bench`` command sets
-``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` before JAX starts
-its CPU backend, unless XLA_FLAGS already names a device count.
+``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` (and, on AVX-512,
+``--xla_cpu_prefer_vector_width=512``) before JAX starts its CPU backend,
+unless XLA_FLAGS already names a device count.
 """
 
 from __future__ import annotations
@@ -126,10 +127,10 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     import jax.numpy as jnp
     from jax.sharding import NamedSharding, PartitionSpec
 
-    from .engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
+    from .engine import chunk_layout, chunked_advance, initial_chunks, platform_chunk, to_chunks, variant_mesh
     from .sensor import logger_filter
     from .simulate import broadcast_params
-    from .stepper import StepperConfig, advance, initial_state
+    from .stepper import StepperConfig, advance, initial_state, relaxation_is_small
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     n = model.segments
@@ -156,15 +157,16 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     k0 = jnp.asarray(0, jnp.int32)
     mesh = variant_mesh()
     ndev = len(mesh.devices.ravel())
-    chunk, chunks = chunk_layout(B, DEFAULT_CHUNK, ndev)
-    cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0)
+    chunk, chunks = chunk_layout(B, platform_chunk(B, ndev), ndev)
+    small = relaxation_is_small(p, h)  # as simulate, ensemble and the fits run it
+    cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=small)
     sharding = NamedSharding(mesh, PartitionSpec("variants"))
     pc = jax.device_put(to_chunks(p, chunk, chunks, dtype), sharding)
     sc = jax.device_put(initial_chunks(model, chunk, chunks, sections, dtype), sharding)
     runners.append(runner(chunked_advance(model, cfg, blocks, mesh), (pc, sc, k0),
                           f"chunked_advance ({chunks}x{chunk} on {ndev} devices)"))
     if B == 1:
-        cfg1 = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=1)
+        cfg1 = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=1, small_relaxation=small)
         fn1 = jax.jit(lambda p_, s_, k: advance(model, cfg1, p_, s_, k, blocks))
         runners.append(runner(fn1, (broadcast_params(p, 1, dtype, 1), initial_state(model, 1, sections, dtype, 1),
                                     k0), "advance (link_axis=1, one device)"))
@@ -331,7 +333,7 @@ def register(subparsers) -> None:
                     "side by side with a vectorised NumPy and a compiled Numba reference of the same model "
                     "(medians of repeats; compile times apart). Before JAX starts it sets XLA_FLAGS="
                     f"--xla_force_host_platform_device_count=<cores> (one JAX CPU device per core: {os.cpu_count()} "
-                    "here) "
+                    "here; on AVX-512 also --xla_cpu_prefer_vector_width=512) "
                     "unless XLA_FLAGS already names a device count. Run it on an idle machine.")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results as JSON")
     p.add_argument("--quick", action="store_true",
@@ -340,6 +342,7 @@ def register(subparsers) -> None:
     p.add_argument("--repeats", type=int, default=None, help="measurements per figure (default 5; quick: 3)")
     p.add_argument("--min-time", type=float, default=None, help="seconds per measurement (default 0.5; quick: 0.25)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy reference")
+    p.add_argument("--no-numba", action="store_true", help="skip the Numba reference (e.g. on a GPU machine)")
     p.add_argument("--numba-tanh", choices=("rational", "exp"), default="rational",
                    help="the Numba kernel's tanh: rational (float32 accuracy, default) or exp (float64 accuracy)")
     p.add_argument("--cases", default=None, metavar="BxN,...",
@@ -367,7 +370,7 @@ def _bench(args) -> int:
     load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
     rows = run_benchmark(cases, float64=args.float64, repeats=repeats, min_time_s=min_time,
-                         numpy=not args.no_numpy, numba_tanh=args.numba_tanh,
+                         numpy=not args.no_numpy, numba=not args.no_numba, numba_tanh=args.numba_tanh,
                          log=lambda *a: print(*a, file=sys.stderr, flush=True))
     info = machine_info()
     info["load_avg_start"] = load_start
