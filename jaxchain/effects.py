@@ -256,6 +256,26 @@ def drive_motion(effects: frozenset[str], e: EffectParams, t, speed_m_s, pitch_m
     return offset, speed
 
 
+
+def friction_rise(effects: frozenset[str], e: EffectParams, speed_m_s):
+    """Rise of the friction coefficient at link speed v (m/s): the sum of the switched-on friction
+    effects' terms (:func:`stribeck_rise`)."""
+    rise = 0.0
+    for effect in effects_where(effects, "friction"):
+        if effect.chain_term is not None:
+            rise = rise + effect.chain_term(e, speed_m_s)
+    return rise
+
+
+def held_force(effects: frozenset[str], e: EffectParams, t, speed_m_s, pitch_m):
+    """Force (N) on the links the sprocket holds, shared in proportion to how firmly each is held: the
+    sum of the switched-on force effects' terms (:func:`impact_force`)."""
+    force = 0.0
+    for effect in effects_where(effects, "force"):
+        if effect.chain_term is not None:
+            force = force + effect.chain_term(e, t, speed_m_s, pitch_m)
+    return force
+
 for _effect in (
     Effect("maxwell2", "material", (Parameter("maxwell2_k_N_per_m", "N/m", 1.0e5, 0.0),
                                     Parameter("maxwell2_d_Ns_per_m", "N·s/m", 1.0e7, 0.0)),

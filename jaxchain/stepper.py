@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .drive import polygon_motion, reference_speed, reference_travel
-from .effects import check_effects, drive_motion, impact_force, stribeck_rise
+from .effects import check_effects, drive_motion, effects_where, friction_rise, held_force
 from .friction import (
     friction_coefficient,
     load_friction,
@@ -178,8 +178,7 @@ def drive_terms(model: ChainModel, p: ModelParams, t, h: float, effects: frozens
     offset, v_c = polygon_motion(t, run.speed_m_s, model.rig.pitch_m, run.teeth)
     extra_offset, extra_speed = drive_motion(effects, p.effects, t, run.speed_m_s, model.rig.pitch_m, run.teeth)
     travel = reference_travel(t, run.speed_m_s)
-    impact = (impact_force(p.effects, t, run.speed_m_s, model.rig.pitch_m) if "meshing_impact" in effects
-              else jnp.zeros_like(travel))
+    impact = held_force(effects, p.effects, t, run.speed_m_s, model.rig.pitch_m) + jnp.zeros_like(travel)
     return DriveTerms(travel, offset + extra_offset, v_c + extra_speed, impact,
                       reference_speed(t + 0.5 * h, run.speed_m_s))
 
@@ -209,8 +208,8 @@ def segment_loads(model: ChainModel, p: ModelParams, c: VariantTerms, d: DriveTe
     force_prev = jnp.take(force, model.prev_index, axis=link_axis)
     normal = normal_force(bc["rail"], mass, bc["slide_curvature_per_m"], P, pressing_force(force_prev, force))
     mu = friction_coefficient(p.friction, v, c.load_term)
-    if "stribeck" in effects:
-        mu = mu + stribeck_rise(p.effects, v)
+    if effects_where(effects, "friction"):
+        mu = mu + friction_rise(effects, p.effects, v)
     resist = mu * normal
     if model.layout.has_brake:
         resist = resist + bc["brake_N_per_m"] * P
@@ -218,7 +217,7 @@ def segment_loads(model: ChainModel, p: ModelParams, c: VariantTerms, d: DriveTe
     k_drive = bc["drive"] * c.k_drive
     c_drive = bc["drive"] * c.c_drive
     drive = k_drive * (d.offset - u) + c_drive * (d.speed - v)
-    if "meshing_impact" in effects:  # on the held links, in proportion to how firmly each is held
+    if effects_where(effects, "force"):  # on the held links, in proportion to how firmly each is held
         held = bc["drive"] / jnp.sum(bc["drive"], axis=link_axis, keepdims=True)
         drive = drive + held * d.impact
     total = force - force_prev + friction + drive

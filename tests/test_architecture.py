@@ -75,11 +75,14 @@ def test_a_registered_run_effect_is_a_close_loop_candidate_and_simulates(toy_eff
     assert "toy_wobble" in effects.CATALOG  # the tables read from the registry see it
     model = build_model(load_rig(), 10)
     p = dataclasses.replace(load_params().for_run(0.22, 50.0, "A", 12), effects=ToyParams(toy_amplitude_m=2e-4))
-    base = run_model(model, p, 2.0, progress=False).record.accel_m_s2.to_numpy()
-    off = run_model(model, dataclasses.replace(p, effects=ToyParams()), 2.0, progress=False,
+    base = run_model(model, p, 2.0, progress=False, float64=True).record.accel_m_s2.to_numpy()
+    off = run_model(model, dataclasses.replace(p, effects=ToyParams()), 2.0, progress=False, float64=True,
                     effects=frozenset({"toy_wobble"})).record.accel_m_s2.to_numpy()
-    on = run_model(model, p, 2.0, progress=False, effects=frozenset({"toy_wobble"})).record.accel_m_s2.to_numpy()
-    np.testing.assert_array_equal(off, base)  # zero amplitude: the base model
+    on = run_model(model, p, 2.0, progress=False, float64=True,
+                   effects=frozenset({"toy_wobble"})).record.accel_m_s2.to_numpy()
+    # zero amplitude: the base model.  Not bit for bit: the extra term changes how XLA fuses the drive's
+    # per-sample terms, so they round differently; in float64 that stays at rounding level.
+    np.testing.assert_allclose(off, base, rtol=0, atol=1e-9 * np.abs(base).max())
     assert np.sqrt(np.mean((on - base) ** 2)) > 1e-3 * np.sqrt(np.mean(base**2))
 
 
