@@ -36,10 +36,17 @@ class StaleStateError(RuntimeError):
 
 
 def file_digest(path: str | os.PathLike[str]) -> str:
-    """SHA-256 of a file, or of a folder's files (relative names and contents, in sorted order)."""
+    """SHA-256 of a file, or of a folder's files (relative names and contents, in sorted order).
+
+    Hidden files and folders (names starting with a dot) are left out of a folder's digest: they are
+    no data (DATA.md), and an output folder inside the dataset folder must not change its digest
+    through its own state files.
+    """
     path = Path(path)
     h = hashlib.sha256()
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    files = (sorted(p for p in path.rglob("*") if p.is_file()
+                    and not any(part.startswith(".") for part in p.relative_to(path).parts))
+             if path.is_dir() else [path])
     for f in files:
         h.update(str(f.relative_to(path) if path.is_dir() else f.name).encode())
         h.update(b"\0")

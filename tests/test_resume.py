@@ -53,3 +53,13 @@ def test_folder_digest_sees_names_and_contents(tmp_path):
     before = file_digest(data)
     (data / "runs.csv").rename(data / "other.csv")
     assert file_digest(data) != before
+
+
+def test_hidden_files_do_not_change_a_folder_digest(tmp_path):
+    data = _inputs(tmp_path)
+    before = file_digest(data)
+    (data / "out").mkdir()
+    (data / "out" / ".close_loop_state.json").write_text("{}")
+    (data / ".cache").mkdir()
+    (data / ".cache" / "x").write_text("1")
+    assert file_digest(data) == before
