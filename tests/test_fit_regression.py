@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import _fit_regression_cases as cases
+from fitting.select import RUN_RULE
 
 SAVED = json.loads((Path(__file__).parent / "fixtures" / "fit_regression.json").read_text())
 
@@ -53,14 +54,21 @@ def test_friction_fit_is_unchanged(tmp_path):
 
 @pytest.mark.slow
 def test_close_loop_report_is_unchanged(tmp_path):
+    # The close loop simulates its virtual rig and its candidates in float32.  The fixture predates the
+    # faster stepper (issue 12), which computes the same model in another order: float64 records agree to
+    # 1e-11 (benchmarks/stepper_records.py), float32 ones round differently, which moves the virtual data's
+    # spectral error by ~6e-4 and the rejected (unidentifiable) pitch_pattern's fitted deviation by tens of
+    # per cent.  So: the same decisions exactly, the errors to 1e-2, every rejected candidate still below the
+    # acceptance threshold.  (With the stepper of the fixture's commit the report matched to 1e-4.)
     now, before = cases.close_loop_case(tmp_path), SAVED["close_loop"]
     assert [e["name"] for e in now["effects"]] == [e["name"] for e in before["effects"]]
     assert [e["name"] for e in now["rejected"]] == [e["name"] for e in before["rejected"]]
-    for e_now, e_before in zip(now["effects"] + now["rejected"], before["effects"] + before["rejected"]):
+    for e in now["rejected"]:
+        assert not e["criterion_gain"] > RUN_RULE.min_bic_gain, e["name"]
+    for e_now, e_before in zip(now["effects"], before["effects"]):
         for k, v in e_before["params"].items():
-            assert e_now["params"][k] == pytest.approx(v, rel=1e-4), k
-        assert e_now["criterion_gain"] == pytest.approx(e_before["criterion_gain"], rel=1e-4)
-    assert now["final"]["spectral_error_db"] == pytest.approx(before["final"]["spectral_error_db"], rel=1e-4)
-    assert now["baseline"] == before["baseline"]
+            assert e_now["params"][k] == pytest.approx(v, rel=1e-2), k
+    for key in ("baseline", "final"):
+        assert now[key]["spectral_error_db"] == pytest.approx(before[key]["spectral_error_db"], rel=1e-2)
     assert [(u["order_of"], u["runs"]) for u in now["unexplained"]] == [(u["order_of"], u["runs"])
                                                                         for u in before["unexplained"]]
