@@ -233,6 +233,35 @@ $drive_only
             acc[b] += kdr * (off[b] - ui) + cdr * (vc[b] - vi)
 
 
+PTS = np.array($points)
+SECV = np.array($secv, F)
+KIND = np.array($kinds)
+
+
+@njit(error_model="numpy", inline="always")
+def _section_codes(code, xlo, xhi, ub):
+    """code[i]: the stretch every variant's link i lies inside, clear of the blends, this
+    step (its loop position within xlo..xhi + u, |u| <= ub), or -1 (float64, scalar)."""
+    n = code.shape[0]
+    r = ub + $reach + 1e-6 * (abs(xlo) + abs(xhi) + $L)
+    d = xhi - xlo + 2.0 * r
+    a = $s00 + xlo - r
+    if not (abs(a) < 1e12 and d < $L):
+        for i in range(n):
+            code[i] = -1
+        return
+    a = a - $L * np.floor(a / $L)
+    k = 0
+    for i in range(n):
+        if a >= $L:
+            a -= $L
+            k = 0
+        while a >= PTS[k + 1]:
+            k += 1
+        code[i] = k if (a > PTS[k] and a + d < PTS[k + 1]) else -1
+        a += $P
+
+
 @njit(fastmath=FM, error_model="numpy")
 def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, h, tr,
            racc, rspd, rdrv, rinl, fbad, lbad):
@@ -254,6 +283,11 @@ def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M
     xin = np.empty(C, F)
     up = np.empty(C, F)
     u0 = np.empty(C, F)
+    umx = np.zeros(C, F)
+    code = np.empty(n, np.int64)
+    for i in range(n):
+        for b in range(C):
+            umx[b] = _mx(umx[b], abs(u[i, b]))
     fo = fo_state
     fn = fo_spare
     for smp in range(nsamp):
@@ -272,6 +306,17 @@ def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M
                 vc[b] = prm[14, b] * r * prm[12, b] * cphi
                 vmid[b] = prm[10, b] * rmid
                 dacc[b] = F(0.0)
+            # which links lie inside one section for every variant of the block this step
+            xlo = xref[0]
+            xhi = xref[0]
+            for b in range(C):
+                xlo = min(xlo, xref[b])
+                xhi = max(xhi, xref[b])
+            ub = umx[0]
+            for b in range(C):
+                ub = _mx(ub, umx[b])
+                umx[b] = F(0.0)
+            _section_codes(code, float(xlo), float(xhi), float(ub))
             # link 0 (its trailing element n - 1 is still at the start of the step)
             for b in range(C):
                 i = 0
@@ -282,16 +327,13 @@ $pass1_16
             if tr == 0:
                 for b in range(C):
                     dvtr[b] = dvrow[b]
-            # link i, then element i - 1 (both its links are updated now)
+            # link i, then element i - 1 (both its links are updated now): the blended
+            # properties where a variant may be near a section boundary, else the
+            # section's own values with its zero terms left out
             for i in range(1, n):
                 ip = i - 1
-                for b in range(C):
-$pass1_20
-                    e = ip
-                    fe = fp
-                    un_ahead = un
-$pass2_20
-                    up[b] = un
+                cs = code[i]
+$link_bodies
                 if i == tr:
                     for b in range(C):
                         dvtr[b] = dvrow[b]
@@ -451,29 +493,42 @@ def advance(u, v, fo, spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, h, tr,
                M, h, tr, racc[blk], rspd[blk], rdrv[blk], rinl[blk], fbad[blk], lbad[blk])
 ''')
 
-_PASS1 = '''
-ui = u[i, b]
-vi = v[i, b]
-fi = fo[i, b]
-fp = $fprev
-s = s0[i] + xref[b] + ui
-s = s - F($L) * np.floor(s * F($inv_L))
-$props
-mass = $mass
-normal = $normal
-resist = $resist
-sl = _tanh(vi * F($inv_veps))
-fd = resist * (F(1.0) - sl * sl) * F($inv_veps)
-kdr = $kdr
-cdr = $cdr
-drv = kdr * (off[b] - ui) + cdr * (vc[b] - vi)
-dv = hh * (fi - fp - resist * sl + drv) / (mass + hh * (fd + cdr))
-vn = vi + dv
-v[i, b] = vn
-un = ui + hh * (vn - vmid[b])
-u[i, b] = un
-$store
-'''
+def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, drive_store: str) -> str:
+    """Source of link i's force and velocity update (lane b).
+
+    ``terms`` says which properties may be non-zero (rail, goods, curv, drive, brake):
+    the terms of the others are left out, which changes no result (each is an exact
+    zero added).  ``props`` defines the properties from ``s`` (the blend) or is empty
+    (the section's values are set before the loop).
+    """
+    P = rm.pitch_m
+    lines = ["ui = u[i, b]", "vi = v[i, b]", "fi = fo[i, b]", f"fp = {fprev}"]
+    if props:
+        lines += ["s = s0[i] + xref[b] + ui", f"s = s - F({rm.length_m!r}) * np.floor(s * F({1.0 / rm.length_m!r}))",
+                  props]
+    lines.append(f"mass = F({rm.mass_kg!r}) + goods * prm[7, b]" if terms["goods"] else f"mass = F({rm.mass_kg!r})")
+    normal = ([f"rail * mass * F({GRAVITY_M_S2!r})"] if terms["rail"] else []) + (
+        [f"curv * F({P!r}) * _mx(F(0.5) * (fp + fi), F(0.0))"] if terms["curv"] else [])
+    resist = (["(prm[6, b] + prm[5, b] * abs(vi)) * normal"] if normal else []) + (
+        [f"brake * F({P!r})"] if terms["brake"] else [])
+    force, damping = "fi - fp", []
+    if normal:
+        lines.append("normal = " + " + ".join(normal))
+    if resist:
+        inv_veps = repr(1.0 / FRICTION_REG_SPEED_M_S)
+        lines += ["resist = " + " + ".join(resist), f"sl = _tanh(vi * F({inv_veps}))",
+                  f"fd = resist * (F(1.0) - sl * sl) * F({inv_veps})"]
+        force, damping = force + " - resist * sl", damping + ["fd"]
+    if terms["drive"]:
+        lines += ["kdr = drive * prm[8, b]", "cdr = drive * prm[9, b]",
+                  "drv = kdr * (off[b] - ui) + cdr * (vc[b] - vi)"]
+        force, damping = force + " + drv", damping + ["cdr"]
+        store += "\n" + drive_store
+    denominator = f"mass + hh * ({' + '.join(damping)})" if damping else "mass"
+    lines += [f"dv = hh * ({force}) / ({denominator})", "vn = vi + dv", "v[i, b] = vn", "un = ui + hh * (vn - vmid[b])",
+              "u[i, b] = un", store]
+    return "\n".join(lines)
+
 
 _PASS2 = '''
 dq = (un_ahead - $behind) * F($inv_K)
@@ -569,6 +624,34 @@ def _layout_code(rm: ReferenceModel, only: tuple[int, ...] | None = None) -> tup
     return "\n".join(lines), exprs
 
 
+PROPERTY_NAMES = ("rail", "goods", "curv", "drive", "brake")
+
+SECTION_MARGIN_M = 1e-4
+"""Least clearance, beyond the blend's reach, of a link taken to lie inside one section: more
+than the rounding of its float32 loop position (another 1e-6 of |position| is added)."""
+
+
+def _sections(rm: ReferenceModel, dtype, exprs: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The stretches between blended boundaries (and the loop's wrap), with their properties.
+
+    Returns the stretches' end points (sections + 1,), float64, from 0 to L; each stretch's
+    five properties (sections, 5) as the blend computes them away from every boundary (each
+    smoothed step exactly 0 or 1: the same sums in the same order, so the same values).
+    """
+    points = np.unique(np.concatenate([[0.0, rm.length_m], rm.boundaries_m]))
+    F = np.dtype(dtype).type
+    values = []
+    for lo, hi in zip(points[:-1], points[1:]):
+        mid = 0.5 * (lo + hi)
+        env = {"F": F, **{f"sb{k}": F(1.0 if c < mid else 0.0) for k, c in enumerate(rm.boundaries_m)}}
+        values.append([F(eval(e, env)) for e in exprs])   # noqa: S307 - our own generated expressions
+    return points, np.array(values, dtype)
+
+
+def _terms(values) -> dict:
+    return {name: bool(x != 0.0) for name, x in zip(PROPERTY_NAMES, values)}
+
+
 def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     """The Python source of the Numba kernel for one model, dtype and tanh."""
     dtype = np.dtype(dtype).name
@@ -577,22 +660,11 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     if tanh not in _TANH:
         raise ValueError(f"tanh must be one of {sorted(_TANH)}, got {tanh!r}")
     props, exprs = _layout_code(rm)
-    has_curv = exprs[2] != "F(0.0)"
-    has_brake = exprs[4] != "F(0.0)"
-    has_goods = exprs[1] != "F(0.0)"
+    everywhere = {name: e != "F(0.0)" for name, e in zip(PROPERTY_NAMES, exprs)}
     L, P, K = rm.length_m, rm.pitch_m, rm.K
-    const = dict(L=repr(L), inv_L=repr(1.0 / L), inv_veps=repr(1.0 / FRICTION_REG_SPEED_M_S))
-    pass1_args = dict(
-        props=props,
-        mass=f"F({rm.mass_kg!r}) + goods * prm[7, b]" if has_goods else f"F({rm.mass_kg!r})",
-        normal=(f"rail * mass * F({GRAVITY_M_S2!r})"
-                + (f" + curv * F({P!r}) * _mx(F(0.5) * (fp + fi), F(0.0))" if has_curv else "")),
-        resist="(prm[6, b] + prm[5, b] * abs(vi)) * normal" + (f" + brake * F({P!r})" if has_brake else ""),
-        kdr="drive * prm[8, b]", cdr="drive * prm[9, b]", **const)
-    pass1 = string.Template(_PASS1).substitute(fprev="fo[ip, b]", store="dvrow[b] = dv\ndacc[b] += drv",
-                                               **pass1_args)
-    links_pass1 = string.Template(_PASS1).substitute(fprev="fprev[i]", store="dvl[i] = dv\ndrvl[i] = drv",
-                                                     **pass1_args).replace(", b]", "]")
+    lane_store, drive_store = "dvrow[b] = dv\numx[b] = _mx(umx[b], abs(un))", "dacc[b] += drv"
+    pass1 = _pass1(rm, everywhere, props, "fo[ip, b]", lane_store, drive_store)
+    links_pass1 = _pass1(rm, everywhere, props, "fprev[i]", "dvl[i] = dv", "drvl[i] = drv").replace(", b]", "]")
     w = COMPRESSION_RAMP_M
     pass2_args = dict(
         inv_K=repr(1.0 / K), inv_w_c=repr(1.0 / w), w_c=repr(w), eps=repr(COMPRESSION_TANGENT),
@@ -601,16 +673,35 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     pass2 = string.Template(_PASS2).substitute(behind="up[b]", phi=phi(_PHI_BRANCH), **pass2_args)
     links_pass2 = string.Template(_PASS2).substitute(behind="u[e, b]", phi=phi(_PHI_SELECT),
                                                      **pass2_args).replace(", b]", "]")
+    # the link loop's bodies: blended where a variant may be near a boundary, else one per
+    # pattern of non-zero section properties
+    points, values = _sections(rm, dtype, exprs)
+    patterns: list[dict] = []
+    kinds = []
+    for row in values:
+        t = _terms(row)
+        if t not in patterns:
+            patterns.append(t)
+        kinds.append(patterns.index(t))
+    tail = "e = ip\nfe = fp\nun_ahead = un\n" + pass2 + "\nup[b] = un"
+    bodies = ["if cs < 0:", "    for b in range(C):", _indent(pass1 + "\n" + tail, 8)]
+    for g, t in enumerate(patterns):
+        bodies.append(f"elif KIND[cs] == {g}:")
+        bodies += [f"    {name} = SECV[cs, {k}]" for k, name in enumerate(PROPERTY_NAMES) if t[name]]
+        bodies += ["    for b in range(C):",
+                   _indent(_pass1(rm, t, "", "fo[ip, b]", lane_store, drive_store) + "\n" + tail, 8)]
+    reach = rm.blend_m * (0.5 if rm.ramp == "smoothstep" else 1.0)
     drive_props, _ = _layout_code(rm, only=(3,))
     drive_only = drive_props + "\nkdr = drive * prm[8, b]\ncdr = drive * prm[9, b]"
     inlet = rm.drive_inlet_m - rm.blend_m - float(rm.position_m[0]) - 0.5 * P
     return _SOURCE.substitute(
         **_prelude_args(dtype, tanh),
+        points=repr(points.tolist()), secv=repr(values.astype(np.float64).tolist()), kinds=repr(kinds),
+        reach=repr(reach + SECTION_MARGIN_M), s00=repr(float(rm.position_m[0])),
         inv_p=repr(1.0 / rm.link_pitch_m), p=repr(rm.link_pitch_m), inlet=repr(inlet), inv_P=repr(1.0 / P),
-        pass1_16=_indent(pass1, 16), pass1_20=_indent(pass1, 20), pass2_16=_indent(pass2, 16),
-        pass2_20=_indent(pass2, 20), links_pass1=_indent(links_pass1, 16),
-        links_pass2=_indent(links_pass2, 16),
-        drive_only=_indent(drive_only, 12), **const)
+        P=repr(P), pass1_16=_indent(pass1, 16), pass2_16=_indent(pass2, 16), link_bodies=_indent("\n".join(bodies), 16),
+        links_pass1=_indent(links_pass1, 16), links_pass2=_indent(links_pass2, 16),
+        drive_only=_indent(drive_only, 12), L=repr(L), inv_L=repr(1.0 / L))
 
 
 _KERNELS: dict[str, object] = {}
