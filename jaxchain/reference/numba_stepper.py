@@ -35,6 +35,7 @@ first kernel raises LLVM's limit on run-time alias checks for the process (see
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import string
@@ -161,8 +162,15 @@ F = np.$dtype
 
 
 @njit(fastmath=FM, error_model="numpy", inline="always")
-def _tanh(x):
+def _tanh_frac(x):
+    """(n, d) with tanh(x) = n / d (the division left to the caller, who may share it)."""
 $tanh_body
+
+
+@njit(fastmath=FM, error_model="numpy", inline="always")
+def _tanh(x):
+    n, d = _tanh_frac(x)
+    return n / d
 
 
 @njit(fastmath=FM, error_model="numpy", inline="always")
@@ -493,13 +501,16 @@ def advance(u, v, fo, spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, h, tr,
                M, h, tr, racc[blk], rspd[blk], rdrv[blk], rinl[blk], fbad[blk], lbad[blk])
 ''')
 
-def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, drive_store: str) -> str:
+def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, drive_store: str,
+           share: bool = False) -> str:
     """Source of link i's force and velocity update (lane b).
 
     ``terms`` says which properties may be non-zero (rail, goods, curv, drive, brake):
     the terms of the others are left out, which changes no result (each is an exact
     zero added).  ``props`` defines the properties from ``s`` (the blend) or is empty
-    (the section's values are set before the loop).
+    (the section's values are set before the loop).  With ``share``, the friction's tanh
+    and x of element i − 1's Zener update (pass 2, same loop) share one division:
+    1/(d·d2) for n/d and k2·h/d2.
     """
     P = rm.pitch_m
     lines = ["ui = u[i, b]", "vi = v[i, b]", "fi = fo[i, b]", f"fp = {fprev}"]
@@ -516,8 +527,13 @@ def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, 
         lines.append("normal = " + " + ".join(normal))
     if resist:
         inv_veps = repr(1.0 / FRICTION_REG_SPEED_M_S)
-        lines += ["resist = " + " + ".join(resist), f"sl = _tanh(vi * F({inv_veps}))",
-                  f"fd = resist * (F(1.0) - sl * sl) * F({inv_veps})"]
+        lines.append("resist = " + " + ".join(resist))
+        if share:
+            lines += [f"tn, td = _tanh_frac(vi * F({inv_veps}))", ZENER_X.replace("fe", "fp").replace(
+                "x = prm[15, b] / d2", "rz = F(1.0) / (td * d2)\nsl = tn * (d2 * rz)\nx = prm[15, b] * (td * rz)")]
+        else:
+            lines.append(f"sl = _tanh(vi * F({inv_veps}))")
+        lines.append(f"fd = resist * (F(1.0) - sl * sl) * F({inv_veps})")
         force, damping = force + " - resist * sl", damping + ["fd"]
     if terms["drive"]:
         lines += ["kdr = drive * prm[8, b]", "cdr = drive * prm[9, b]",
@@ -530,16 +546,19 @@ def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, 
     return "\n".join(lines)
 
 
+ZENER_X = """fpl = _mx(fe, F(0.0))
+d2 = prm[2, b] + prm[4, b] * fpl
+x = prm[15, b] / d2"""
+"""x = a·h of element e's Zener update (k2·h / d2); pass 1 may compute it, sharing a division."""
+
 _PASS2 = '''
 dq = (un_ahead - $behind) * F($inv_K)
 y = _mn(_mx(dq * F($inv_w_c) + F(1.0), F(0.0)), F(1.0))
 y3 = y * y * y
 en = F($eps) * dq + F($one_m_eps) * (_mx(dq, F(0.0)) + F($w_c) * (y3 - F(0.5) * y3 * y - F(0.5)))
 eo = st[e, b]
-fpl = _mx(fe, F(0.0))
+$zener_x
 k1 = prm[0, b] + prm[3, b] * fpl
-d2 = prm[2, b] + prm[4, b] * fpl
-x = prm[15, b] / d2
 xs = _mx(x, F($small))
 ix = _mn(d2 * prm[16, b], F($inv_small))
 ex = _exp_neg(xs)
@@ -569,14 +588,15 @@ _TANH = {
     x2 = xc * xc
 $p_poly
 $q_poly
-    return _if_less(abs(x), F($tiny), x, xc * p / q)''',
+    ax = abs(x)
+    return _if_less(ax, F($tiny), x, xc * p), _if_less(ax, F($tiny), F(1.0), q)''',
     "exp": '''
     ax = _mn(abs(x), F(20.0))
     e = _exp_neg(F(2.0) * ax)
-    t = (F(1.0) - e) / (F(1.0) + e)
-    return _if_less(x, F(0.0), -t, t)''',
+    t = F(1.0) - e
+    return _if_less(x, F(0.0), -t, t), F(1.0) + e''',
     "libm": '''
-    return F(math.tanh(x))''',
+    return F(math.tanh(x)), F(1.0)''',
 }
 
 
@@ -670,8 +690,9 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
         inv_K=repr(1.0 / K), inv_w_c=repr(1.0 / w), w_c=repr(w), eps=repr(COMPRESSION_TANGENT),
         one_m_eps=repr(1.0 - COMPRESSION_TANGENT), small=repr(SMALL_X), inv_small=repr(1.0 / SMALL_X))
     phi = lambda form: string.Template(form).substitute(small=repr(SMALL_X))
-    pass2 = string.Template(_PASS2).substitute(behind="up[b]", phi=phi(_PHI_BRANCH), **pass2_args)
-    links_pass2 = string.Template(_PASS2).substitute(behind="u[e, b]", phi=phi(_PHI_SELECT),
+    pass2, pass2_shared = (string.Template(_PASS2).substitute(behind="up[b]", phi=phi(_PHI_BRANCH), zener_x=z,
+                                                              **pass2_args) for z in (ZENER_X, ""))
+    links_pass2 = string.Template(_PASS2).substitute(behind="u[e, b]", phi=phi(_PHI_SELECT), zener_x=ZENER_X,
                                                      **pass2_args).replace(", b]", "]")
     # the link loop's bodies: blended where a variant may be near a boundary, else one per
     # pattern of non-zero section properties
@@ -683,13 +704,16 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
         if t not in patterns:
             patterns.append(t)
         kinds.append(patterns.index(t))
-    tail = "e = ip\nfe = fp\nun_ahead = un\n" + pass2 + "\nup[b] = un"
-    bodies = ["if cs < 0:", "    for b in range(C):", _indent(pass1 + "\n" + tail, 8)]
+    def body(t: dict, props: str) -> str:
+        share = t["rail"] or t["curv"] or t["brake"]   # a friction tanh to share a division with
+        return "\n".join([_pass1(rm, t, props, "fo[ip, b]", lane_store, drive_store, share),
+                          "e = ip\nfe = fp\nun_ahead = un", pass2_shared if share else pass2, "up[b] = un"])
+
+    bodies = ["if cs < 0:", "    for b in range(C):", _indent(body(everywhere, props), 8)]
     for g, t in enumerate(patterns):
         bodies.append(f"elif KIND[cs] == {g}:")
         bodies += [f"    {name} = SECV[cs, {k}]" for k, name in enumerate(PROPERTY_NAMES) if t[name]]
-        bodies += ["    for b in range(C):",
-                   _indent(_pass1(rm, t, "", "fo[ip, b]", lane_store, drive_store) + "\n" + tail, 8)]
+        bodies += ["    for b in range(C):", _indent(body(t, ""), 8)]
     reach = rm.blend_m * (0.5 if rm.ramp == "smoothstep" else 1.0)
     drive_props, _ = _layout_code(rm, only=(3,))
     drive_only = drive_props + "\nkdr = drive * prm[8, b]\ncdr = drive * prm[9, b]"
@@ -723,6 +747,34 @@ def _llvm_options() -> None:
         llvm.set_option("jaxchain", "-vectorize-memory-check-threshold=256")
         llvm.set_option("jaxchain", "-memory-check-merge-threshold=256")
         _LLVM_OPTIONS_SET = True
+
+
+@contextlib.contextmanager
+def _full_width(itemsize: int):
+    """Compile with vectors of a whole AVX-512 register (16 float32 or 8 float64 lanes).
+
+    LLVM's cost model prefers 256-bit vectors on these CPUs, but the link loops run up to
+    2x faster at 512 bits (two 512-bit FMA units).  The loop vectoriser's width is a
+    process-wide option, so it is set only while a kernel compiles (under the lock) and
+    then reset; the notes LLVM prints for loops it cannot vectorise at that width go to
+    /dev/null meanwhile.
+    """
+    import os
+
+    import llvmlite.binding as llvm
+
+    with _LOCK:
+        llvm.set_option("jaxchain", f"-force-vector-width={64 // itemsize}")
+        saved = os.dup(2)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(null)
+            llvm.set_option("jaxchain", "-force-vector-width=0")
 
 
 def cache_dir():
@@ -918,15 +970,13 @@ class NumbaStepper:
         rec = [np.zeros((self.blocks, samples, self.C), self.dtype) for _ in range(4)]
         if self._spare is None or self._spare.shape != st.force.shape:
             self._spare = np.empty_like(st.force)
-        if self.layout == "links":   # one variant per block: the link arrays as (blocks, n)
-            flat = lambda a: a.reshape(a.shape[:2])
-            self._ns["advance_links"](flat(st.u), flat(st.v), flat(st.force), flat(self._spare), flat(st.strain),
-                                      st.filt, st.accel, flat(self.prm), self.s0, self.sos, st.step // self.M,
-                                      samples, self.M, self.h, self.rm.tracked, *rec, st.first_bad, st.bad_link)
-        else:
-            self._ns["advance"](st.u, st.v, st.force, self._spare, st.strain, st.filt, st.accel, self.prm, self.s0,
-                                self.sos, st.step // self.M, samples, self.M, self.h, self.rm.tracked, *rec,
-                                st.first_bad, st.bad_link)
+        links = self.layout == "links"   # one variant per block: the link arrays as (blocks, n)
+        flat = (lambda a: a.reshape(a.shape[:2])) if links else (lambda a: a)
+        kernel = self._ns["advance_links" if links else "advance"]
+        with contextlib.nullcontext() if kernel.signatures else _full_width(self.dtype.itemsize):
+            kernel(flat(st.u), flat(st.v), flat(st.force), flat(self._spare), flat(st.strain), st.filt, st.accel,
+                   flat(self.prm), self.s0, self.sos, st.step // self.M, samples, self.M, self.h, self.rm.tracked,
+                   *rec, st.first_bad, st.bad_link)
         st.step += samples * self.M
         names = ("accel_m_s2", "speed_m_s", "drive_force_N", "inlet_force_N")
         return {k: self._from_blocks(r) for k, r in zip(names, rec)}
