@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import re
 import string
 import sys
 import threading
@@ -153,6 +154,14 @@ _EXP = {
                     ln2_lo=1.90821492927058770002e-10, degree=12),
 }
 
+_EXP_BODY = '''
+    y = -_mn(x, F($exp_max))
+    kk = y * F(1.4426950408889634) + F($exp_magic)
+    k = kk - F($exp_magic)
+    r = (y - k * F($ln2_hi)) - k * F($ln2_lo)
+$exp_poly
+    return p * _pow2_from_magic(kk)'''
+
 _PRELUDE = '''
 import math
 import numpy as np
@@ -175,12 +184,7 @@ def _tanh(x):
 
 @njit(fastmath=FM, error_model="numpy", inline="always")
 def _exp_neg(x):
-    y = -_mn(x, F($exp_max))
-    kk = y * F(1.4426950408889634) + F($exp_magic)
-    k = kk - F($exp_magic)
-    r = (y - k * F($ln2_hi)) - k * F($ln2_lo)
-$exp_poly
-    return p * _pow2_from_magic(kk)
+$exp_body
 
 
 @njit(fastmath=FM, error_model="numpy", inline="always")
@@ -244,6 +248,7 @@ $drive_only
 PTS = np.array($points)
 SECV = np.array($secv, F)
 KIND = np.array($kinds)
+KC = np.array($kc, F)
 
 
 @njit(error_model="numpy", inline="always")
@@ -272,7 +277,7 @@ def _section_codes(code, xlo, xhi, ub):
 
 @njit(fastmath=FM, error_model="numpy")
 def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, h, tr,
-           racc, rspd, rdrv, rinl, fbad, lbad):
+           racc, rspd, rdrv, rinl, fbad, lbad, kc):
     # Every array written in a link loop is read there only at the address it writes
     # (or not at all): then LLVM's runtime alias checks pass and the vector loop runs.
     # Hence the element forces are double-buffered (read fo, write fn) and the new
@@ -280,6 +285,7 @@ def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M
     n, C = u.shape
     S = sos.shape[0]
     hh = F(h)
+$kc_locals
     xref = np.empty(C, F)
     off = np.empty(C, F)
     vc = np.empty(C, F)
@@ -496,9 +502,10 @@ def advance_links(u, v, fo, spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, 
 @njit(parallel=True, fastmath=FM, error_model="numpy")
 def advance(u, v, fo, spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, h, tr,
             racc, rspd, rdrv, rinl, fbad, lbad):
+    kc = KC.copy()   # the link loop's constants, as values LLVM does not fold (see _pool)
     for blk in prange(u.shape[0]):
         _block(u[blk], v[blk], fo[blk], spare[blk], st[blk], filt[blk], accel[blk], prm[blk], s0, sos, k0, nsamp,
-               M, h, tr, racc[blk], rspd[blk], rdrv[blk], rinl[blk], fbad[blk], lbad[blk])
+               M, h, tr, racc[blk], rspd[blk], rdrv[blk], rinl[blk], fbad[blk], lbad[blk], kc)
 ''')
 
 def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, drive_store: str,
@@ -552,7 +559,7 @@ x = prm[15, b] / d2"""
 """x = a·h of element e's Zener update (k2·h / d2); pass 1 may compute it, sharing a division."""
 
 _PASS2 = '''
-dq = (un_ahead - $behind) * F($inv_K)
+dq = (un_ahead - $behind)$per_link
 y = _mn(_mx(dq * F($inv_w_c) + F(1.0), F(0.0)), F(1.0))
 y3 = y * y * y
 en = F($eps) * dq + F($one_m_eps) * (_mx(dq, F(0.0)) + F($w_c) * (y3 - F(0.5) * y3 * y - F(0.5)))
@@ -672,6 +679,45 @@ def _terms(values) -> dict:
     return {name: bool(x != 0.0) for name, x in zip(PROPERTY_NAMES, values)}
 
 
+def _inline(body: str, args: str, out: str, prefix: str) -> str:
+    """A helper's body (parameter x, one return) written out in place: ``out = f(args)``.
+
+    Its locals get ``prefix``, so they cannot meet the caller's names; written out, its
+    constants can join the kernel's constant pool (see :func:`_pool`).
+    """
+    names = set(re.findall(r"^\s*(\w+)(?:, (\w+))? = ", body, re.M))
+    local = {n for pair in names for n in pair if n} | {"x"}
+    lines = [f"{prefix}x = {args}"]
+    for line in body.strip("\n").splitlines():
+        line = re.sub(r"\b(" + "|".join(sorted(local)) + r")\b", lambda m: prefix + m.group(1), line.strip())
+        lines.append(f"{out} = {line[len('return '):]}" if line.startswith("return ") else line)
+    return "\n".join(lines)
+
+
+def _inline_helpers(text: str, prelude: dict) -> str:
+    """The tanh and exp calls of the link loop written out (see :func:`_inline`)."""
+    calls = {"_tanh_frac": prelude["tanh_body"], "_exp_neg": prelude["exp_body"]}
+
+    def expand(m: re.Match) -> str:
+        pad, out, fn, args = m.groups()
+        return _indent(_inline(calls[fn], args, out, f"_{fn[1]}"), len(pad))
+
+    return re.sub(r"^( *)(\w+(?:, \w+)?) = (_tanh_frac|_exp_neg)\((.*)\)$", expand, text, flags=re.M)
+
+
+_LITERAL = re.compile(r"F\((-?[0-9][0-9.e+-]*(?: / [0-9][0-9.e+-]*)?)\)")
+
+
+def _pool(text: str, pool: dict[str, int]) -> str:
+    """Literal constants F(c) of the link loop as names kc_j, read from an array at the block's start.
+
+    Written as literals, LLVM keeps each in the constant pool and reloads it inside the loop
+    (an address and a broadcast: about a third of the loop's instructions); as values it
+    cannot see, they stay in registers or are reloaded from the stack in one instruction.
+    """
+    return _LITERAL.sub(lambda m: f"kc_{pool.setdefault(m.group(1), len(pool))}", text)
+
+
 def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     """The Python source of the Numba kernel for one model, dtype and tanh."""
     dtype = np.dtype(dtype).name
@@ -687,7 +733,7 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     links_pass1 = _pass1(rm, everywhere, props, "fprev[i]", "dvl[i] = dv", "drvl[i] = drv").replace(", b]", "]")
     w = COMPRESSION_RAMP_M
     pass2_args = dict(
-        inv_K=repr(1.0 / K), inv_w_c=repr(1.0 / w), w_c=repr(w), eps=repr(COMPRESSION_TANGENT),
+        per_link=f" * F({1.0 / K!r})" if K > 1 else "", inv_w_c=repr(1.0 / w), w_c=repr(w), eps=repr(COMPRESSION_TANGENT),
         one_m_eps=repr(1.0 - COMPRESSION_TANGENT), small=repr(SMALL_X), inv_small=repr(1.0 / SMALL_X))
     phi = lambda form: string.Template(form).substitute(small=repr(SMALL_X))
     pass2, pass2_shared = (string.Template(_PASS2).substitute(behind="up[b]", phi=phi(_PHI_BRANCH), zener_x=z,
@@ -714,16 +760,20 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
         bodies.append(f"elif KIND[cs] == {g}:")
         bodies += [f"    {name} = SECV[cs, {k}]" for k, name in enumerate(PROPERTY_NAMES) if t[name]]
         bodies += ["    for b in range(C):", _indent(body(t, ""), 8)]
+    prelude, pool = _prelude_args(dtype, tanh), {}
+    pass1, pass2, link_bodies = (_pool(_inline_helpers(text, prelude), pool)
+                                 for text in (pass1, pass2, "\n".join(bodies)))
+    kc = [float(eval(c)) for c in pool]   # noqa: S307 - numeric literals of our own source
     reach = rm.blend_m * (0.5 if rm.ramp == "smoothstep" else 1.0)
     drive_props, _ = _layout_code(rm, only=(3,))
     drive_only = drive_props + "\nkdr = drive * prm[8, b]\ncdr = drive * prm[9, b]"
     inlet = rm.drive_inlet_m - rm.blend_m - float(rm.position_m[0]) - 0.5 * P
     return _SOURCE.substitute(
-        **_prelude_args(dtype, tanh),
+        **prelude, kc=repr(kc), kc_locals=_indent("\n".join(f"kc_{j} = kc[{j}]" for j in range(len(kc))), 4),
         points=repr(points.tolist()), secv=repr(values.astype(np.float64).tolist()), kinds=repr(kinds),
         reach=repr(reach + SECTION_MARGIN_M), s00=repr(float(rm.position_m[0])),
         inv_p=repr(1.0 / rm.link_pitch_m), p=repr(rm.link_pitch_m), inlet=repr(inlet), inv_P=repr(1.0 / P),
-        P=repr(P), pass1_16=_indent(pass1, 16), pass2_16=_indent(pass2, 16), link_bodies=_indent("\n".join(bodies), 16),
+        P=repr(P), pass1_16=_indent(pass1, 16), pass2_16=_indent(pass2, 16), link_bodies=_indent(link_bodies, 16),
         links_pass1=_indent(links_pass1, 16), links_pass2=_indent(links_pass2, 16),
         drive_only=_indent(drive_only, 12), L=repr(L), inv_L=repr(1.0 / L))
 
@@ -1004,9 +1054,10 @@ def _prelude_args(dtype, tanh: str) -> dict:
     """Substitutions of the helper functions' source (dtype, tanh, exp)."""
     e = _EXP[np.dtype(dtype).name]
     return dict(
-        dtype=np.dtype(dtype).name, exp_max=repr(e["max"]), exp_magic=repr(e["magic"]), ln2_hi=repr(e["ln2_hi"]),
-        ln2_lo=repr(e["ln2_lo"]),
-        exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(e["degree"] + 1)]),
+        dtype=np.dtype(dtype).name,
+        exp_body=string.Template(_EXP_BODY).substitute(
+            exp_max=repr(e["max"]), exp_magic=repr(e["magic"]), ln2_hi=repr(e["ln2_hi"]), ln2_lo=repr(e["ln2_lo"]),
+            exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(e["degree"] + 1)])),
         tanh_body=string.Template(_TANH[tanh]).substitute(
             clamp=repr(TANH_CLAMP), tiny=repr(TANH_TINY),
             p_poly=_horner("p", "x2", list(TANH_P)), q_poly=_horner("q", "x2", list(TANH_Q))))
