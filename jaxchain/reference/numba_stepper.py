@@ -515,9 +515,12 @@ def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, 
     ``terms`` says which properties may be non-zero (rail, goods, curv, drive, brake):
     the terms of the others are left out, which changes no result (each is an exact
     zero added).  ``props`` defines the properties from ``s`` (the blend) or is empty
-    (the section's values are set before the loop).  With ``share``, the friction's tanh
-    and x of element i − 1's Zener update (pass 2, same loop) share one division:
-    1/(d·d2) for n/d and k2·h/d2.
+    (the section's values are set before the loop).
+
+    With ``share`` (and friction), the velocity update and x of element i − 1's Zener
+    update (pass 2, same loop) cost one division: with tanh = n/d, the update's fraction
+    f/(m + h·C) times d² is ((f₀·d − R·n)·d) / (m·d² + h·(R·(d² − n²)/v_ε + c·d²)) = N/D,
+    and 1/(D·d2) gives both N/D and k2·h/d2.
     """
     P = rm.pitch_m
     lines = ["ui = u[i, b]", "vi = v[i, b]", "fi = fo[i, b]", f"fp = {fprev}"]
@@ -532,24 +535,28 @@ def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, 
     force, damping = "fi - fp", []
     if normal:
         lines.append("normal = " + " + ".join(normal))
-    if resist:
-        inv_veps = repr(1.0 / FRICTION_REG_SPEED_M_S)
-        lines.append("resist = " + " + ".join(resist))
-        if share:
-            lines += [f"tn, td = _tanh_frac(vi * F({inv_veps}))", ZENER_X.replace("fe", "fp").replace(
-                "x = prm[15, b] / d2", "rz = F(1.0) / (td * d2)\nsl = tn * (d2 * rz)\nx = prm[15, b] * (td * rz)")]
-        else:
-            lines.append(f"sl = _tanh(vi * F({inv_veps}))")
-        lines.append(f"fd = resist * (F(1.0) - sl * sl) * F({inv_veps})")
-        force, damping = force + " - resist * sl", damping + ["fd"]
     if terms["drive"]:
         lines += ["kdr = drive * prm[8, b]", "cdr = drive * prm[9, b]",
                   "drv = kdr * (off[b] - ui) + cdr * (vc[b] - vi)"]
-        force, damping = force + " + drv", damping + ["cdr"]
+        force += " + drv"
         store += "\n" + drive_store
-    denominator = f"mass + hh * ({' + '.join(damping)})" if damping else "mass"
-    lines += [f"dv = hh * ({force}) / ({denominator})", "vn = vi + dv", "v[i, b] = vn", "un = ui + hh * (vn - vmid[b])",
-              "u[i, b] = un", store]
+    inv_veps = repr(1.0 / FRICTION_REG_SPEED_M_S)
+    if resist:
+        lines.append("resist = " + " + ".join(resist))
+    if resist and share:
+        damping = [f"resist * ((td - tn) * (td + tn)) * F({inv_veps})"] + (["cdr * td2"] if terms["drive"] else [])
+        lines += [f"tn, td = _tanh_frac(vi * F({inv_veps}))", ZENER_X.replace("fe", "fp").split("\nx =")[0],
+                  "td2 = td * td", f"num = ({force}) * td - resist * tn",
+                  f"den = mass * td2 + hh * ({' + '.join(damping)})", "rz = F(1.0) / (den * d2)",
+                  "dv = hh * (num * td) * (d2 * rz)", "x = prm[15, b] * (den * rz)"]
+    else:
+        if resist:
+            lines += [f"sl = _tanh(vi * F({inv_veps}))", f"fd = resist * (F(1.0) - sl * sl) * F({inv_veps})"]
+            force, damping = force + " - resist * sl", ["fd"]
+        damping += ["cdr"] if terms["drive"] else []
+        denominator = f"mass + hh * ({' + '.join(damping)})" if damping else "mass"
+        lines.append(f"dv = hh * ({force}) / ({denominator})")
+    lines += ["vn = vi + dv", "v[i, b] = vn", "un = ui + hh * (vn - vmid[b])", "u[i, b] = un", store]
     return "\n".join(lines)
 
 
