@@ -67,12 +67,7 @@ def test_numpy_reference_matches_jax_stepper(numpy_run):
 
 def test_numpy_reference_matches_jax_with_brake_and_falling_friction():
     """A brake section and rail B (μ falls with speed), the paths the default run does not take."""
-    from jaxchain.rig import Section
-
-    layout = list(RIG.layout)
-    layout[0] = Section("straight", "return", 3.0)
-    layout.insert(1, Section("brake", "return", 0.6354, force_N=20.0))
-    model = build_model(dataclasses.replace(RIG, layout=tuple(layout)), 10)
+    model = brake_model()
     assert model.layout.has_brake
     p = load_params().for_run(0.22, 50.0, "B", 12)
     with jax.enable_x64(True):
@@ -110,6 +105,66 @@ def test_numba_kernel_matches_numpy_reference(numpy_run, layout):
     assert rel_err(final.u, state.u) < 1e-9
     first_bad, _ = nb.first_bad(bs)
     assert np.all(first_bad == -1)
+
+
+def brake_model():
+    """The rig with a brake section on the return strand (the fast path's brake-only stretch)."""
+    from jaxchain.rig import Section
+
+    layout = list(RIG.layout)
+    layout[0] = Section("straight", "return", 3.0)
+    layout.insert(1, Section("brake", "return", 0.6354, force_N=20.0))
+    return build_model(dataclasses.replace(RIG, layout=tuple(layout)), 10)
+
+
+@pytest.mark.parametrize("K", [1, 10, "brake"])
+def test_numba_section_stretches_are_the_numpy_blend(K):
+    """Where the kernel takes a link to lie inside one stretch for every variant, the NumPy
+    reference's blended properties over all the positions it may have are that stretch's values."""
+    pytest.importorskip("numba")
+    from jaxchain.reference.numba_stepper import _kernel, kernel_source
+    from jaxchain.reference.numpy_stepper import layout_properties
+
+    rm = reference_model(brake_model() if K == "brake" else build_model(RIG, K))
+    ns = _kernel(kernel_source(rm, np.float64))
+    code = np.empty(rm.n, np.int64)
+    rng = np.random.default_rng(0)
+    fast = 0
+    for xlo, spread, ub in ((0.0, 0.0, 0.0), (1.37, 0.05, 0.002), (31.0, 0.6, 0.01), (2.0, 0.1, 0.4)):
+        ns["_section_codes"](code, xlo, xlo + spread, ub)
+        inside = np.flatnonzero(code >= 0)
+        fast += inside.size
+        # every position link i may take this step: s0 + [xlo, xhi] + [-ub, ub], edges included
+        offsets = np.concatenate([[xlo - ub, xlo + spread + ub], rng.uniform(xlo - ub, xlo + spread + ub, 64)])
+        s = np.mod(rm.position_m[inside, None] + offsets, rm.length_m)
+        props = layout_properties(rm, s)
+        for k, name in enumerate(("rail", "goods", "curv", "drive", "brake")):
+            want = np.broadcast_to(props[k], s.shape)
+            assert np.all(want == ns["SECV"][code[inside], k][:, None]), name
+    assert fast > rm.n   # the fast path is taken
+    ns["_section_codes"](code, np.nan, np.nan, 0.0)
+    assert np.all(code == -1)
+
+
+def test_numba_kernel_matches_numpy_with_brake_and_falling_friction():
+    """The kernel's brake stretch and rail B (μ falls with speed) against the NumPy reference,
+    blocks of 32 variants: the vector loop at its full width and interleave."""
+    pytest.importorskip("numba")
+    from jaxchain.reference.numba_stepper import NumbaStepper
+
+    model = brake_model()
+    B = 64
+    p = dataclasses.replace(load_params().for_run(0.22, 50.0, "B", 12),
+                            run=RunConditions(np.linspace(0.1, 0.3, B), np.linspace(0.0, 60.0, B), np.full(B, 12.0)))
+    h, M, _ = choose_time_step(model, p)
+    ns = NumpyStepper(model, p, h, M, np.float64)
+    samples = round(0.6 * RIG.sample_rate_hz)
+    _, rec = ns.advance(ns.initial_state(), samples)
+    nb = NumbaStepper(model, p, h, M, np.float64, tanh="exp", layout="variants")
+    assert (nb.C, nb.vectors) == (32, 4)
+    out = nb.advance(nb.initial_state(), samples)
+    for k in CHANNELS:
+        assert rel_err(out[k], rec[k]) < 1e-9, k
 
 
 def test_rational_tanh_matches_numpy():

@@ -806,15 +806,27 @@ def _llvm_options() -> None:
         _LLVM_OPTIONS_SET = True
 
 
-@contextlib.contextmanager
-def _full_width(itemsize: int):
-    """Compile with vectors of a whole AVX-512 register (16 float32 or 8 float64 lanes).
+def interleave(itemsize: int, lanes: int) -> int:
+    """How many 512-bit vectors a link loop of ``lanes`` iterations works on at once (1, 2 or 4).
 
-    LLVM's cost model prefers 256-bit vectors on these CPUs, but the link loops run up to
-    2x faster at 512 bits (two 512-bit FMA units).  The loop vectoriser's width is a
-    process-wide option, so it is set only while a kernel compiles (under the lock) and
-    then reset; the notes LLVM prints for loops it cannot vectorise at that width go to
-    /dev/null meanwhile.
+    Four independent vectors hide the latency of the long tanh/exp/division chain (measured
+    1.3-1.4x over one); but a loop shorter than width x interleave never enters its vector
+    body, so fewer lanes get fewer.
+    """
+    width = 64 // itemsize
+    return 4 if lanes >= 4 * width else 2 if lanes >= 2 * width else 1
+
+
+@contextlib.contextmanager
+def _full_width(itemsize: int, vectors: int):
+    """Compile with vectors of a whole AVX-512 register (16 float32 or 8 float64 lanes),
+    ``vectors`` of them interleaved (see :func:`interleave`).
+
+    LLVM's cost model prefers 256-bit vectors on these CPUs and interleaves little; the
+    link loops run faster with both.  The loop vectoriser's width and interleave are
+    process-wide options, so they are set only while a kernel compiles (under the lock)
+    and then reset; the notes LLVM prints for loops it cannot vectorise at that width go
+    to /dev/null meanwhile.
     """
     import os
 
@@ -822,6 +834,7 @@ def _full_width(itemsize: int):
 
     with _LOCK:
         llvm.set_option("jaxchain", f"-force-vector-width={64 // itemsize}")
+        llvm.set_option("jaxchain", f"-force-vector-interleave={vectors}")
         saved = os.dup(2)
         null = os.open(os.devnull, os.O_WRONLY)
         os.dup2(null, 2)
@@ -832,6 +845,7 @@ def _full_width(itemsize: int):
             os.close(saved)
             os.close(null)
             llvm.set_option("jaxchain", "-force-vector-width=0")
+            llvm.set_option("jaxchain", "-force-vector-interleave=0")
 
 
 def cache_dir():
@@ -971,7 +985,9 @@ class NumbaStepper:
         assert len(rows) == PARAM_ROWS
         self.prm = self._to_blocks(np.stack(rows).astype(self.dtype))   # (blocks, rows, C)
         self.s0 = rm.position_m.astype(self.dtype)
-        self.source = kernel_source(rm, self.dtype, tanh)
+        self.vectors = interleave(self.dtype.itemsize, rm.n if self.layout == "links" else self.C)
+        # the source names the interleave, so that kernels compiled with each are kept apart
+        self.source = kernel_source(rm, self.dtype, tanh) + f"\n# LLVM vector interleave {self.vectors}\n"
         self._ns = _kernel(self.source)
         self._spare = None
 
@@ -1030,7 +1046,7 @@ class NumbaStepper:
         links = self.layout == "links"   # one variant per block: the link arrays as (blocks, n)
         flat = (lambda a: a.reshape(a.shape[:2])) if links else (lambda a: a)
         kernel = self._ns["advance_links" if links else "advance"]
-        with contextlib.nullcontext() if kernel.signatures else _full_width(self.dtype.itemsize):
+        with contextlib.nullcontext() if kernel.signatures else _full_width(self.dtype.itemsize, self.vectors):
             kernel(flat(st.u), flat(st.v), flat(st.force), flat(self._spare), flat(st.strain), st.filt, st.accel,
                    flat(self.prm), self.s0, self.sos, st.step // self.M, samples, self.M, self.h, self.rm.tracked,
                    *rec, st.first_bad, st.bad_link)
