@@ -767,7 +767,7 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
         bodies.append(f"elif KIND[cs] == {g}:")
         bodies += [f"    {name} = SECV[cs, {k}]" for k, name in enumerate(PROPERTY_NAMES) if t[name]]
         bodies += ["    for b in range(C):", _indent(body(t, ""), 8)]
-    prelude, pool = _prelude_args(dtype, tanh), {}
+    prelude, pool = _prelude_args(dtype, tanh), dict[str, int]()
     pass1, pass2, link_bodies = (_pool(_inline_helpers(text, prelude), pool)
                                  for text in (pass1, pass2, "\n".join(bodies)))
     kc = [float(eval(c)) for c in pool]   # noqa: S307 - numeric literals of our own source
