@@ -18,6 +18,13 @@ The same step as :mod:`jaxchain.reference.numpy_stepper` (and
 - the layout is compiled in: the kernel's source is generated for the model
   (its section boundaries and jumps become constants), as XLA folds the
   static layout into the JAX program;
+- the blend only near boundaries: each step a scalar pass finds the links
+  that lie clear of every blend for all variants of the block; they take
+  their stretch's exact values in a loop body without the terms that are
+  zero there (see :func:`_sections`);
+- one division per link-step (see :func:`_pass1`), and the loop's constants
+  read from an array, not re-materialised from LLVM's constant pool
+  (see :func:`_pool`);
 - the friction smoothing tanh(v/v_ε) by a rational approximation of float32
   accuracy (the Eigen/XLA one, ``tanh="rational"``, the default), and e^{−x}
   of the Zener update by a polynomial with exact range reduction, both
@@ -30,7 +37,8 @@ The same step as :mod:`jaxchain.reference.numpy_stepper` (and
 
 Compiled kernels are cached on disk (see :func:`cache_dir`).  Building the
 first kernel raises LLVM's limit on run-time alias checks for the process (see
-:func:`_llvm_options`).  Numba is optional: ``pip install jaxchain[bench]``.
+:func:`_llvm_options`); while a kernel compiles, 512-bit vectors and their
+interleave are forced (see :func:`_full_width`).  Numba is optional: ``pip install jaxchain[bench]``.
 """
 
 from __future__ import annotations
