@@ -18,6 +18,13 @@ The same step as :mod:`jaxchain.reference.numpy_stepper` (and
 - the layout is compiled in: the kernel's source is generated for the model
   (its section boundaries and jumps become constants), as XLA folds the
   static layout into the JAX program;
+- the blend only near boundaries: each step a scalar pass finds the links
+  that lie clear of every blend for all variants of the block; they take
+  their stretch's exact values in a loop body without the terms that are
+  zero there (see :func:`_sections`);
+- one division per link-step (see :func:`_pass1`), and the loop's constants
+  read from an array, not re-materialised from LLVM's constant pool
+  (see :func:`_pool`);
 - the friction smoothing tanh(v/v_ε) by a rational approximation of float32
   accuracy (the Eigen/XLA one, ``tanh="rational"``, the default), and e^{−x}
   of the Zener update by a polynomial with exact range reduction, both
@@ -30,13 +37,16 @@ The same step as :mod:`jaxchain.reference.numpy_stepper` (and
 
 Compiled kernels are cached on disk (see :func:`cache_dir`).  Building the
 first kernel raises LLVM's limit on run-time alias checks for the process (see
-:func:`_llvm_options`).  Numba is optional: ``pip install jaxchain[bench]``.
+:func:`_llvm_options`); while a kernel compiles, 512-bit vectors and their
+interleave are forced (see :func:`_full_width`).  Numba is optional: ``pip install jaxchain[bench]``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import re
 import string
 import sys
 import threading
@@ -152,6 +162,14 @@ _EXP = {
                     ln2_lo=1.90821492927058770002e-10, degree=12),
 }
 
+_EXP_BODY = '''
+    y = -_mn(x, F($exp_max))
+    kk = y * F(1.4426950408889634) + F($exp_magic)
+    k = kk - F($exp_magic)
+    r = (y - k * F($ln2_hi)) - k * F($ln2_lo)
+$exp_poly
+    return p * _pow2_from_magic(kk)'''
+
 _PRELUDE = '''
 import math
 import numpy as np
@@ -161,18 +179,20 @@ F = np.$dtype
 
 
 @njit(fastmath=FM, error_model="numpy", inline="always")
-def _tanh(x):
+def _tanh_frac(x):
+    """(n, d) with tanh(x) = n / d (the division left to the caller, who may share it)."""
 $tanh_body
 
 
 @njit(fastmath=FM, error_model="numpy", inline="always")
+def _tanh(x):
+    n, d = _tanh_frac(x)
+    return n / d
+
+
+@njit(fastmath=FM, error_model="numpy", inline="always")
 def _exp_neg(x):
-    y = -_mn(x, F($exp_max))
-    kk = y * F(1.4426950408889634) + F($exp_magic)
-    k = kk - F($exp_magic)
-    r = (y - k * F($ln2_hi)) - k * F($ln2_lo)
-$exp_poly
-    return p * _pow2_from_magic(kk)
+$exp_body
 
 
 @njit(fastmath=FM, error_model="numpy", inline="always")
@@ -233,9 +253,39 @@ $drive_only
             acc[b] += kdr * (off[b] - ui) + cdr * (vc[b] - vi)
 
 
+PTS = np.array($points)
+SECV = np.array($secv, F)
+KIND = np.array($kinds)
+KC = np.array($kc, F)
+
+
+@njit(error_model="numpy", inline="always")
+def _section_codes(code, xlo, xhi, ub):
+    """code[i]: the stretch every variant's link i lies inside, clear of the blends, this
+    step (its loop position within xlo..xhi + u, |u| <= ub), or -1 (float64, scalar)."""
+    n = code.shape[0]
+    r = ub + $reach + 1e-6 * (abs(xlo) + abs(xhi) + $L)
+    d = xhi - xlo + 2.0 * r
+    a = $s00 + xlo - r
+    if not (abs(a) < 1e12 and d < $L):
+        for i in range(n):
+            code[i] = -1
+        return
+    a = a - $L * np.floor(a / $L)
+    k = 0
+    for i in range(n):
+        if a >= $L:
+            a -= $L
+            k = 0
+        while a >= PTS[k + 1]:
+            k += 1
+        code[i] = k if (a > PTS[k] and a + d < PTS[k + 1]) else -1
+        a += $P
+
+
 @njit(fastmath=FM, error_model="numpy")
 def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, h, tr,
-           racc, rspd, rdrv, rinl, fbad, lbad):
+           racc, rspd, rdrv, rinl, fbad, lbad, kc):
     # Every array written in a link loop is read there only at the address it writes
     # (or not at all): then LLVM's runtime alias checks pass and the vector loop runs.
     # Hence the element forces are double-buffered (read fo, write fn) and the new
@@ -243,6 +293,7 @@ def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M
     n, C = u.shape
     S = sos.shape[0]
     hh = F(h)
+$kc_locals
     xref = np.empty(C, F)
     off = np.empty(C, F)
     vc = np.empty(C, F)
@@ -254,6 +305,11 @@ def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M
     xin = np.empty(C, F)
     up = np.empty(C, F)
     u0 = np.empty(C, F)
+    umx = np.zeros(C, F)
+    code = np.empty(n, np.int64)
+    for i in range(n):
+        for b in range(C):
+            umx[b] = _mx(umx[b], abs(u[i, b]))
     fo = fo_state
     fn = fo_spare
     for smp in range(nsamp):
@@ -272,6 +328,17 @@ def _block(u, v, fo_state, fo_spare, st, filt, accel, prm, s0, sos, k0, nsamp, M
                 vc[b] = prm[14, b] * r * prm[12, b] * cphi
                 vmid[b] = prm[10, b] * rmid
                 dacc[b] = F(0.0)
+            # which links lie inside one section for every variant of the block this step
+            xlo = xref[0]
+            xhi = xref[0]
+            for b in range(C):
+                xlo = min(xlo, xref[b])
+                xhi = max(xhi, xref[b])
+            ub = umx[0]
+            for b in range(C):
+                ub = _mx(ub, umx[b])
+                umx[b] = F(0.0)
+            _section_codes(code, float(xlo), float(xhi), float(ub))
             # link 0 (its trailing element n - 1 is still at the start of the step)
             for b in range(C):
                 i = 0
@@ -282,16 +349,13 @@ $pass1_16
             if tr == 0:
                 for b in range(C):
                     dvtr[b] = dvrow[b]
-            # link i, then element i - 1 (both its links are updated now)
+            # link i, then element i - 1 (both its links are updated now): the blended
+            # properties where a variant may be near a section boundary, else the
+            # section's own values with its zero terms left out
             for i in range(1, n):
                 ip = i - 1
-                for b in range(C):
-$pass1_20
-                    e = ip
-                    fe = fp
-                    un_ahead = un
-$pass2_20
-                    up[b] = un
+                cs = code[i]
+$link_bodies
                 if i == tr:
                     for b in range(C):
                         dvtr[b] = dvrow[b]
@@ -446,45 +510,77 @@ def advance_links(u, v, fo, spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, 
 @njit(parallel=True, fastmath=FM, error_model="numpy")
 def advance(u, v, fo, spare, st, filt, accel, prm, s0, sos, k0, nsamp, M, h, tr,
             racc, rspd, rdrv, rinl, fbad, lbad):
+    kc = KC.copy()   # the link loop's constants, as values LLVM does not fold (see _pool)
     for blk in prange(u.shape[0]):
         _block(u[blk], v[blk], fo[blk], spare[blk], st[blk], filt[blk], accel[blk], prm[blk], s0, sos, k0, nsamp,
-               M, h, tr, racc[blk], rspd[blk], rdrv[blk], rinl[blk], fbad[blk], lbad[blk])
+               M, h, tr, racc[blk], rspd[blk], rdrv[blk], rinl[blk], fbad[blk], lbad[blk], kc)
 ''')
 
-_PASS1 = '''
-ui = u[i, b]
-vi = v[i, b]
-fi = fo[i, b]
-fp = $fprev
-s = s0[i] + xref[b] + ui
-s = s - F($L) * np.floor(s * F($inv_L))
-$props
-mass = $mass
-normal = $normal
-resist = $resist
-sl = _tanh(vi * F($inv_veps))
-fd = resist * (F(1.0) - sl * sl) * F($inv_veps)
-kdr = $kdr
-cdr = $cdr
-drv = kdr * (off[b] - ui) + cdr * (vc[b] - vi)
-dv = hh * (fi - fp - resist * sl + drv) / (mass + hh * (fd + cdr))
-vn = vi + dv
-v[i, b] = vn
-un = ui + hh * (vn - vmid[b])
-u[i, b] = un
-$store
-'''
+def _pass1(rm: ReferenceModel, terms: dict, props: str, fprev: str, store: str, drive_store: str,
+           share: bool = False) -> str:
+    """Source of link i's force and velocity update (lane b).
+
+    ``terms`` says which properties may be non-zero (rail, goods, curv, drive, brake):
+    the terms of the others are left out, which changes no result (each is an exact
+    zero added).  ``props`` defines the properties from ``s`` (the blend) or is empty
+    (the section's values are set before the loop).
+
+    With ``share`` (and friction), the velocity update and x of element i − 1's Zener
+    update (pass 2, same loop) cost one division: with tanh = n/d, the update's fraction
+    f/(m + h·C) times d² is ((f₀·d − R·n)·d) / (m·d² + h·(R·(d² − n²)/v_ε + c·d²)) = N/D,
+    and 1/(D·d2) gives both N/D and k2·h/d2.
+    """
+    P = rm.pitch_m
+    lines = ["ui = u[i, b]", "vi = v[i, b]", "fi = fo[i, b]", f"fp = {fprev}"]
+    if props:
+        lines += ["s = s0[i] + xref[b] + ui", f"s = s - F({rm.length_m!r}) * np.floor(s * F({1.0 / rm.length_m!r}))",
+                  props]
+    lines.append(f"mass = F({rm.mass_kg!r}) + goods * prm[7, b]" if terms["goods"] else f"mass = F({rm.mass_kg!r})")
+    normal = ([f"rail * mass * F({GRAVITY_M_S2!r})"] if terms["rail"] else []) + (
+        [f"curv * F({P!r}) * _mx(F(0.5) * (fp + fi), F(0.0))"] if terms["curv"] else [])
+    resist = (["(prm[6, b] + prm[5, b] * abs(vi)) * normal"] if normal else []) + (
+        [f"brake * F({P!r})"] if terms["brake"] else [])
+    force, damping = "fi - fp", []
+    if normal:
+        lines.append("normal = " + " + ".join(normal))
+    if terms["drive"]:
+        lines += ["kdr = drive * prm[8, b]", "cdr = drive * prm[9, b]",
+                  "drv = kdr * (off[b] - ui) + cdr * (vc[b] - vi)"]
+        force += " + drv"
+        store += "\n" + drive_store
+    inv_veps = repr(1.0 / FRICTION_REG_SPEED_M_S)
+    if resist:
+        lines.append("resist = " + " + ".join(resist))
+    if resist and share:
+        damping = [f"resist * ((td - tn) * (td + tn)) * F({inv_veps})"] + (["cdr * td2"] if terms["drive"] else [])
+        lines += [f"tn, td = _tanh_frac(vi * F({inv_veps}))", ZENER_X.replace("fe", "fp").split("\nx =")[0],
+                  "td2 = td * td", f"num = ({force}) * td - resist * tn",
+                  f"den = mass * td2 + hh * ({' + '.join(damping)})", "rz = F(1.0) / (den * d2)",
+                  "dv = hh * (num * td) * (d2 * rz)", "x = prm[15, b] * (den * rz)"]
+    else:
+        if resist:
+            lines += [f"sl = _tanh(vi * F({inv_veps}))", f"fd = resist * (F(1.0) - sl * sl) * F({inv_veps})"]
+            force, damping = force + " - resist * sl", ["fd"]
+        damping += ["cdr"] if terms["drive"] else []
+        denominator = f"mass + hh * ({' + '.join(damping)})" if damping else "mass"
+        lines.append(f"dv = hh * ({force}) / ({denominator})")
+    lines += ["vn = vi + dv", "v[i, b] = vn", "un = ui + hh * (vn - vmid[b])", "u[i, b] = un", store]
+    return "\n".join(lines)
+
+
+ZENER_X = """fpl = _mx(fe, F(0.0))
+d2 = prm[2, b] + prm[4, b] * fpl
+x = prm[15, b] / d2"""
+"""x = a·h of element e's Zener update (k2·h / d2); pass 1 may compute it, sharing a division."""
 
 _PASS2 = '''
-dq = (un_ahead - $behind) * F($inv_K)
+dq = (un_ahead - $behind)$per_link
 y = _mn(_mx(dq * F($inv_w_c) + F(1.0), F(0.0)), F(1.0))
 y3 = y * y * y
 en = F($eps) * dq + F($one_m_eps) * (_mx(dq, F(0.0)) + F($w_c) * (y3 - F(0.5) * y3 * y - F(0.5)))
 eo = st[e, b]
-fpl = _mx(fe, F(0.0))
+$zener_x
 k1 = prm[0, b] + prm[3, b] * fpl
-d2 = prm[2, b] + prm[4, b] * fpl
-x = prm[15, b] / d2
 xs = _mx(x, F($small))
 ix = _mn(d2 * prm[16, b], F($inv_small))
 ex = _exp_neg(xs)
@@ -514,14 +610,15 @@ _TANH = {
     x2 = xc * xc
 $p_poly
 $q_poly
-    return _if_less(abs(x), F($tiny), x, xc * p / q)''',
+    ax = abs(x)
+    return _if_less(ax, F($tiny), x, xc * p), _if_less(ax, F($tiny), F(1.0), q)''',
     "exp": '''
     ax = _mn(abs(x), F(20.0))
     e = _exp_neg(F(2.0) * ax)
-    t = (F(1.0) - e) / (F(1.0) + e)
-    return _if_less(x, F(0.0), -t, t)''',
+    t = F(1.0) - e
+    return _if_less(x, F(0.0), -t, t), F(1.0) + e''',
     "libm": '''
-    return F(math.tanh(x))''',
+    return F(math.tanh(x)), F(1.0)''',
 }
 
 
@@ -569,6 +666,73 @@ def _layout_code(rm: ReferenceModel, only: tuple[int, ...] | None = None) -> tup
     return "\n".join(lines), exprs
 
 
+PROPERTY_NAMES = ("rail", "goods", "curv", "drive", "brake")
+
+SECTION_MARGIN_M = 1e-4
+"""Least clearance, beyond the blend's reach, of a link taken to lie inside one section: more
+than the rounding of its float32 loop position (another 1e-6 of |position| is added)."""
+
+
+def _sections(rm: ReferenceModel, dtype, exprs: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The stretches between blended boundaries (and the loop's wrap), with their properties.
+
+    Returns the stretches' end points (sections + 1,), float64, from 0 to L; each stretch's
+    five properties (sections, 5) as the blend computes them away from every boundary (each
+    smoothed step exactly 0 or 1: the same sums in the same order, so the same values).
+    """
+    points = np.unique(np.concatenate([[0.0, rm.length_m], rm.boundaries_m]))
+    F = np.dtype(dtype).type
+    values = []
+    for lo, hi in zip(points[:-1], points[1:]):
+        mid = 0.5 * (lo + hi)
+        env = {"F": F, **{f"sb{k}": F(1.0 if c < mid else 0.0) for k, c in enumerate(rm.boundaries_m)}}
+        values.append([F(eval(e, env)) for e in exprs])   # noqa: S307 - our own generated expressions
+    return points, np.array(values, dtype)
+
+
+def _terms(values) -> dict:
+    return {name: bool(x != 0.0) for name, x in zip(PROPERTY_NAMES, values)}
+
+
+def _inline(body: str, args: str, out: str, prefix: str) -> str:
+    """A helper's body (parameter x, one return) written out in place: ``out = f(args)``.
+
+    Its locals get ``prefix``, so they cannot meet the caller's names; written out, its
+    constants can join the kernel's constant pool (see :func:`_pool`).
+    """
+    names = set(re.findall(r"^\s*(\w+)(?:, (\w+))? = ", body, re.M))
+    local = {n for pair in names for n in pair if n} | {"x"}
+    lines = [f"{prefix}x = {args}"]
+    for line in body.strip("\n").splitlines():
+        line = re.sub(r"\b(" + "|".join(sorted(local)) + r")\b", lambda m: prefix + m.group(1), line.strip())
+        lines.append(f"{out} = {line[len('return '):]}" if line.startswith("return ") else line)
+    return "\n".join(lines)
+
+
+def _inline_helpers(text: str, prelude: dict) -> str:
+    """The tanh and exp calls of the link loop written out (see :func:`_inline`)."""
+    calls = {"_tanh_frac": prelude["tanh_body"], "_exp_neg": prelude["exp_body"]}
+
+    def expand(m: re.Match) -> str:
+        pad, out, fn, args = m.groups()
+        return _indent(_inline(calls[fn], args, out, f"_{fn[1]}"), len(pad))
+
+    return re.sub(r"^( *)(\w+(?:, \w+)?) = (_tanh_frac|_exp_neg)\((.*)\)$", expand, text, flags=re.M)
+
+
+_LITERAL = re.compile(r"F\((-?[0-9][0-9.e+-]*(?: / [0-9][0-9.e+-]*)?)\)")
+
+
+def _pool(text: str, pool: dict[str, int]) -> str:
+    """Literal constants F(c) of the link loop as names kc_j, read from an array at the block's start.
+
+    Written as literals, LLVM keeps each in the constant pool and reloads it inside the loop
+    (an address and a broadcast: about a third of the loop's instructions); as values it
+    cannot see, they stay in registers or are reloaded from the stack in one instruction.
+    """
+    return _LITERAL.sub(lambda m: f"kc_{pool.setdefault(m.group(1), len(pool))}", text)
+
+
 def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     """The Python source of the Numba kernel for one model, dtype and tanh."""
     dtype = np.dtype(dtype).name
@@ -577,40 +741,56 @@ def kernel_source(rm: ReferenceModel, dtype, tanh: str = "rational") -> str:
     if tanh not in _TANH:
         raise ValueError(f"tanh must be one of {sorted(_TANH)}, got {tanh!r}")
     props, exprs = _layout_code(rm)
-    has_curv = exprs[2] != "F(0.0)"
-    has_brake = exprs[4] != "F(0.0)"
-    has_goods = exprs[1] != "F(0.0)"
+    everywhere = {name: e != "F(0.0)" for name, e in zip(PROPERTY_NAMES, exprs)}
     L, P, K = rm.length_m, rm.pitch_m, rm.K
-    const = dict(L=repr(L), inv_L=repr(1.0 / L), inv_veps=repr(1.0 / FRICTION_REG_SPEED_M_S))
-    pass1_args = dict(
-        props=props,
-        mass=f"F({rm.mass_kg!r}) + goods * prm[7, b]" if has_goods else f"F({rm.mass_kg!r})",
-        normal=(f"rail * mass * F({GRAVITY_M_S2!r})"
-                + (f" + curv * F({P!r}) * _mx(F(0.5) * (fp + fi), F(0.0))" if has_curv else "")),
-        resist="(prm[6, b] + prm[5, b] * abs(vi)) * normal" + (f" + brake * F({P!r})" if has_brake else ""),
-        kdr="drive * prm[8, b]", cdr="drive * prm[9, b]", **const)
-    pass1 = string.Template(_PASS1).substitute(fprev="fo[ip, b]", store="dvrow[b] = dv\ndacc[b] += drv",
-                                               **pass1_args)
-    links_pass1 = string.Template(_PASS1).substitute(fprev="fprev[i]", store="dvl[i] = dv\ndrvl[i] = drv",
-                                                     **pass1_args).replace(", b]", "]")
+    lane_store, drive_store = "dvrow[b] = dv\numx[b] = _mx(umx[b], abs(un))", "dacc[b] += drv"
+    pass1 = _pass1(rm, everywhere, props, "fo[ip, b]", lane_store, drive_store)
+    links_pass1 = _pass1(rm, everywhere, props, "fprev[i]", "dvl[i] = dv", "drvl[i] = drv").replace(", b]", "]")
     w = COMPRESSION_RAMP_M
     pass2_args = dict(
-        inv_K=repr(1.0 / K), inv_w_c=repr(1.0 / w), w_c=repr(w), eps=repr(COMPRESSION_TANGENT),
+        per_link=f" * F({1.0 / K!r})" if K > 1 else "", inv_w_c=repr(1.0 / w), w_c=repr(w), eps=repr(COMPRESSION_TANGENT),
         one_m_eps=repr(1.0 - COMPRESSION_TANGENT), small=repr(SMALL_X), inv_small=repr(1.0 / SMALL_X))
     phi = lambda form: string.Template(form).substitute(small=repr(SMALL_X))
-    pass2 = string.Template(_PASS2).substitute(behind="up[b]", phi=phi(_PHI_BRANCH), **pass2_args)
-    links_pass2 = string.Template(_PASS2).substitute(behind="u[e, b]", phi=phi(_PHI_SELECT),
+    pass2, pass2_shared = (string.Template(_PASS2).substitute(behind="up[b]", phi=phi(_PHI_BRANCH), zener_x=z,
+                                                              **pass2_args) for z in (ZENER_X, ""))
+    links_pass2 = string.Template(_PASS2).substitute(behind="u[e, b]", phi=phi(_PHI_SELECT), zener_x=ZENER_X,
                                                      **pass2_args).replace(", b]", "]")
+    # the link loop's bodies: blended where a variant may be near a boundary, else one per
+    # pattern of non-zero section properties
+    points, values = _sections(rm, dtype, exprs)
+    patterns: list[dict] = []
+    kinds = []
+    for row in values:
+        t = _terms(row)
+        if t not in patterns:
+            patterns.append(t)
+        kinds.append(patterns.index(t))
+    def body(t: dict, props: str) -> str:
+        share = t["rail"] or t["curv"] or t["brake"]   # a friction tanh to share a division with
+        return "\n".join([_pass1(rm, t, props, "fo[ip, b]", lane_store, drive_store, share),
+                          "e = ip\nfe = fp\nun_ahead = un", pass2_shared if share else pass2, "up[b] = un"])
+
+    bodies = ["if cs < 0:", "    for b in range(C):", _indent(body(everywhere, props), 8)]
+    for g, t in enumerate(patterns):
+        bodies.append(f"elif KIND[cs] == {g}:")
+        bodies += [f"    {name} = SECV[cs, {k}]" for k, name in enumerate(PROPERTY_NAMES) if t[name]]
+        bodies += ["    for b in range(C):", _indent(body(t, ""), 8)]
+    prelude, pool = _prelude_args(dtype, tanh), dict[str, int]()
+    pass1, pass2, link_bodies = (_pool(_inline_helpers(text, prelude), pool)
+                                 for text in (pass1, pass2, "\n".join(bodies)))
+    kc = [float(eval(c)) for c in pool]   # noqa: S307 - numeric literals of our own source
+    reach = rm.blend_m * (0.5 if rm.ramp == "smoothstep" else 1.0)
     drive_props, _ = _layout_code(rm, only=(3,))
     drive_only = drive_props + "\nkdr = drive * prm[8, b]\ncdr = drive * prm[9, b]"
     inlet = rm.drive_inlet_m - rm.blend_m - float(rm.position_m[0]) - 0.5 * P
     return _SOURCE.substitute(
-        **_prelude_args(dtype, tanh),
+        **prelude, kc=repr(kc), kc_locals=_indent("\n".join(f"kc_{j} = kc[{j}]" for j in range(len(kc))), 4),
+        points=repr(points.tolist()), secv=repr(values.astype(np.float64).tolist()), kinds=repr(kinds),
+        reach=repr(reach + SECTION_MARGIN_M), s00=repr(float(rm.position_m[0])),
         inv_p=repr(1.0 / rm.link_pitch_m), p=repr(rm.link_pitch_m), inlet=repr(inlet), inv_P=repr(1.0 / P),
-        pass1_16=_indent(pass1, 16), pass1_20=_indent(pass1, 20), pass2_16=_indent(pass2, 16),
-        pass2_20=_indent(pass2, 20), links_pass1=_indent(links_pass1, 16),
-        links_pass2=_indent(links_pass2, 16),
-        drive_only=_indent(drive_only, 12), **const)
+        P=repr(P), pass1_16=_indent(pass1, 16), pass2_16=_indent(pass2, 16), link_bodies=_indent(link_bodies, 16),
+        links_pass1=_indent(links_pass1, 16), links_pass2=_indent(links_pass2, 16),
+        drive_only=_indent(drive_only, 12), L=repr(L), inv_L=repr(1.0 / L))
 
 
 _KERNELS: dict[str, object] = {}
@@ -632,6 +812,48 @@ def _llvm_options() -> None:
         llvm.set_option("jaxchain", "-vectorize-memory-check-threshold=256")
         llvm.set_option("jaxchain", "-memory-check-merge-threshold=256")
         _LLVM_OPTIONS_SET = True
+
+
+def interleave(itemsize: int, lanes: int) -> int:
+    """How many 512-bit vectors a link loop of ``lanes`` iterations works on at once (1, 2 or 4).
+
+    Four independent vectors hide the latency of the long tanh/exp/division chain (measured
+    1.3-1.4x over one); but a loop shorter than width x interleave never enters its vector
+    body, so fewer lanes get fewer.
+    """
+    width = 64 // itemsize
+    return 4 if lanes >= 4 * width else 2 if lanes >= 2 * width else 1
+
+
+@contextlib.contextmanager
+def _full_width(itemsize: int, vectors: int):
+    """Compile with vectors of a whole AVX-512 register (16 float32 or 8 float64 lanes),
+    ``vectors`` of them interleaved (see :func:`interleave`).
+
+    LLVM's cost model prefers 256-bit vectors on these CPUs and interleaves little; the
+    link loops run faster with both.  The loop vectoriser's width and interleave are
+    process-wide options, so they are set only while a kernel compiles (under the lock)
+    and then reset; the notes LLVM prints for loops it cannot vectorise at that width go
+    to /dev/null meanwhile.
+    """
+    import os
+
+    import llvmlite.binding as llvm
+
+    with _LOCK:
+        llvm.set_option("jaxchain", f"-force-vector-width={64 // itemsize}")
+        llvm.set_option("jaxchain", f"-force-vector-interleave={vectors}")
+        saved = os.dup(2)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(null)
+            llvm.set_option("jaxchain", "-force-vector-width=0")
+            llvm.set_option("jaxchain", "-force-vector-interleave=0")
 
 
 def cache_dir():
@@ -771,7 +993,9 @@ class NumbaStepper:
         assert len(rows) == PARAM_ROWS
         self.prm = self._to_blocks(np.stack(rows).astype(self.dtype))   # (blocks, rows, C)
         self.s0 = rm.position_m.astype(self.dtype)
-        self.source = kernel_source(rm, self.dtype, tanh)
+        self.vectors = interleave(self.dtype.itemsize, rm.n if self.layout == "links" else self.C)
+        # the source names the interleave, so that kernels compiled with each are kept apart
+        self.source = kernel_source(rm, self.dtype, tanh) + f"\n# LLVM vector interleave {self.vectors}\n"
         self._ns = _kernel(self.source)
         self._spare = None
 
@@ -827,15 +1051,13 @@ class NumbaStepper:
         rec = [np.zeros((self.blocks, samples, self.C), self.dtype) for _ in range(4)]
         if self._spare is None or self._spare.shape != st.force.shape:
             self._spare = np.empty_like(st.force)
-        if self.layout == "links":   # one variant per block: the link arrays as (blocks, n)
-            flat = lambda a: a.reshape(a.shape[:2])
-            self._ns["advance_links"](flat(st.u), flat(st.v), flat(st.force), flat(self._spare), flat(st.strain),
-                                      st.filt, st.accel, flat(self.prm), self.s0, self.sos, st.step // self.M,
-                                      samples, self.M, self.h, self.rm.tracked, *rec, st.first_bad, st.bad_link)
-        else:
-            self._ns["advance"](st.u, st.v, st.force, self._spare, st.strain, st.filt, st.accel, self.prm, self.s0,
-                                self.sos, st.step // self.M, samples, self.M, self.h, self.rm.tracked, *rec,
-                                st.first_bad, st.bad_link)
+        links = self.layout == "links"   # one variant per block: the link arrays as (blocks, n)
+        flat = (lambda a: a.reshape(a.shape[:2])) if links else (lambda a: a)
+        kernel = self._ns["advance_links" if links else "advance"]
+        with contextlib.nullcontext() if kernel.signatures else _full_width(self.dtype.itemsize, self.vectors):
+            kernel(flat(st.u), flat(st.v), flat(st.force), flat(self._spare), flat(st.strain), st.filt, st.accel,
+                   flat(self.prm), self.s0, self.sos, st.step // self.M, samples, self.M, self.h, self.rm.tracked,
+                   *rec, st.first_bad, st.bad_link)
         st.step += samples * self.M
         names = ("accel_m_s2", "speed_m_s", "drive_force_N", "inlet_force_N")
         return {k: self._from_blocks(r) for k, r in zip(names, rec)}
@@ -863,9 +1085,10 @@ def _prelude_args(dtype, tanh: str) -> dict:
     """Substitutions of the helper functions' source (dtype, tanh, exp)."""
     e = _EXP[np.dtype(dtype).name]
     return dict(
-        dtype=np.dtype(dtype).name, exp_max=repr(e["max"]), exp_magic=repr(e["magic"]), ln2_hi=repr(e["ln2_hi"]),
-        ln2_lo=repr(e["ln2_lo"]),
-        exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(e["degree"] + 1)]),
+        dtype=np.dtype(dtype).name,
+        exp_body=string.Template(_EXP_BODY).substitute(
+            exp_max=repr(e["max"]), exp_magic=repr(e["magic"]), ln2_hi=repr(e["ln2_hi"]), ln2_lo=repr(e["ln2_lo"]),
+            exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(e["degree"] + 1)])),
         tanh_body=string.Template(_TANH[tanh]).substitute(
             clamp=repr(TANH_CLAMP), tiny=repr(TANH_TINY),
             p_poly=_horner("p", "x2", list(TANH_P)), q_poly=_horner("q", "x2", list(TANH_Q))))
