@@ -33,10 +33,14 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .devices import ensure_host_devices  # the set-up lives in jaxchain.devices
+
+if TYPE_CHECKING:
+    from .model import ChainModel
 
 FULL_CASES = tuple((B, N) for N in (54, 540) for B in (1, 64, 1024, 4096))
 QUICK_CASES = ((1, 54), (1024, 54), (1024, 540))
@@ -52,7 +56,7 @@ class Row:
     jax_link_steps_per_s: float
     numba_link_steps_per_s: float | None
     numpy_link_steps_per_s: float | None
-    compile_s: float
+    compile_s: float | None
     numba_compile_s: float | None
     jax_variant: str
     jax_variants: dict
@@ -218,7 +222,7 @@ def machine_info() -> dict:
         try:
             info["numba_threading_layer"] = numba.threading_layer()
         except ValueError:  # no parallel region has run yet
-            info["numba_threading_layer"] = numba.config.THREADING_LAYER
+            info["numba_threading_layer"] = getattr(numba.config, "THREADING_LAYER", None)
     except ImportError:
         info["numba_version"] = None
     return info
@@ -270,7 +274,7 @@ def run_benchmark(cases=FULL_CASES, float64: bool = False, repeats: int = 3, min
             log("numba is not installed (pip install jaxchain[bench]): its column stays empty")
             numba = False
     rig = load_rig()
-    models = {}
+    models: dict[int, ChainModel] = {}
     rows = []
     with jax.enable_x64(float64):
         for B, N in cases:
@@ -288,7 +292,7 @@ def run_benchmark(cases=FULL_CASES, float64: bool = False, repeats: int = 3, min
                 runners.append(_numpy_runner(model, p, h, M, B, dtype))
             for r in runners:
                 r.calibrate(min_time_s)
-            rates = {id(r): [] for r in runners}
+            rates: dict[int, list[float]] = {id(r): [] for r in runners}
             for _ in range(repeats):   # interleaved, so that a change of load hits all alike
                 for r in runners:
                     rates[id(r)].append(r.measure(min_time_s))

@@ -24,7 +24,7 @@ from .stepper import ChainState, StepperConfig, advance, initial_state
 try:  # jax ≥ 0.7 exports shard_map at the top level
     from jax import shard_map as _shard_map
 except ImportError:  # pragma: no cover - older jax
-    from jax.experimental.shard_map import shard_map as _shard_map
+    from jax.experimental.shard_map import shard_map as _shard_map  # type: ignore[no-redef]
 
 DEFAULT_CHUNK = 64
 """Variants per chunk on a CPU: the state of a (540, 64) chunk stays in L2 (32 and 128 ran slower)."""

@@ -303,7 +303,8 @@ def _check_finite(state: ChainState, sample, link_axis: int) -> ChainState:
     return state._replace(first_bad=first, bad_link=link)
 
 
-def energies(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0) -> dict[str, jax.Array]:
+def energies(model: ChainModel, p: ModelParams, state: ChainState, h: float,
+             link_axis: int = 0) -> dict[str, jax.Array]:
     """Kinetic and elastic energy of a state, J, each (B,) (elastic: exact for p4 = p5 = 0)."""
     t = _state_time(state, h)
     mass = segment_loads(model, p, variant_constants(model, p), drive_terms(model, p, t, h), state.u, state.v,

@@ -902,6 +902,7 @@ def _kernel(source: str):
                 tmp.write_text(text)
                 tmp.replace(file)
             spec = importlib.util.spec_from_file_location(name, file)
+            assert spec is not None and spec.loader is not None
             module = importlib.util.module_from_spec(spec)
             sys.modules[name] = module   # numba's cache re-imports the module by name
             spec.loader.exec_module(module)
@@ -997,7 +998,7 @@ class NumbaStepper:
         # the source names the interleave, so that kernels compiled with each are kept apart
         self.source = kernel_source(rm, self.dtype, tanh) + f"\n# LLVM vector interleave {self.vectors}\n"
         self._ns = _kernel(self.source)
-        self._spare = None
+        self._spare: np.ndarray | None = None
 
     # layout conversions
     def _to_blocks(self, a: np.ndarray) -> np.ndarray:
@@ -1088,7 +1089,7 @@ def _prelude_args(dtype, tanh: str) -> dict:
         dtype=np.dtype(dtype).name,
         exp_body=string.Template(_EXP_BODY).substitute(
             exp_max=repr(e["max"]), exp_magic=repr(e["magic"]), ln2_hi=repr(e["ln2_hi"]), ln2_lo=repr(e["ln2_lo"]),
-            exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(e["degree"] + 1)])),
+            exp_poly=_horner("p", "r", [1.0 / math.factorial(k) for k in range(int(e["degree"]) + 1)])),
         tanh_body=string.Template(_TANH[tanh]).substitute(
             clamp=repr(TANH_CLAMP), tiny=repr(TANH_TINY),
             p_poly=_horner("p", "x2", list(TANH_P)), q_poly=_horner("q", "x2", list(TANH_Q))))

@@ -264,7 +264,7 @@ def layout_properties(rm: ReferenceModel, s) -> list:
     """
     s = np.asarray(s)
     used = rm.used_properties
-    out = [float(b) for b in rm.base]
+    out: list[float | np.ndarray] = [float(b) for b in rm.base]
     if not used:
         return out
     if s.size <= 2048:
@@ -429,9 +429,10 @@ class NumpyStepper:
         With ``fields``, also 'force_N' and 'speed_field_m_s' of shape (samples, n, B).
         """
         recs: dict[str, list] = {}
-        pending = None   # the last sample's state, its drive force taken from the next step
+        pending: RefState | None = None   # the last sample's state, its drive force taken from the next step
 
         def flush(drive_sum):
+            assert pending is not None
             for k, v in self.record(pending, drive_sum).items():
                 recs.setdefault(k, []).append(v)
 
