@@ -1,0 +1,146 @@
+"""Run the real commands on the shared independent datasets and tabulate truth against fit.
+
+The shared datasets (``../shared/data``: rig-baseline, rig-example, rig-twofold) were made by an
+independent implementation of MODEL.md, each with its truth beside it (``truth.toml``, and the effects
+no model declares in ``hidden.toml``).  For each dataset this script runs, as a user would,
+
+    jaxchain fit-hysteresis DS --out OUT/DS/hysteresis
+    jaxchain fit-friction   DS --out OUT/DS/friction --hysteresis-fit OUT/DS/hysteresis/hysteresis_fit.json
+    jaxchain close-loop     DS --out OUT/DS/close_loop
+
+(each skipped when its result is already in OUT, so an interrupted validation resumes; ``--only`` picks
+commands) and writes ``OUT/validation.md`` and ``OUT/validation.csv``: parameter, truth, fit, ±2σ,
+error, whether the ±2σ interval holds the truth, and the command's wall time.  For the close loop it
+also lists the effects added against the hidden ones and the unexplained lines.
+
+It takes hours on a 2-core CPU (fit-friction ≈ 11 min and close-loop ≈ 20–30 min per dataset idle);
+it is a validation, not a test.  Usage::
+
+    python benchmarks/validate_shared.py --out out/validation [--data ../shared/data] [--only fit-hysteresis]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pandas as pd
+
+COMMANDS = ("fit-hysteresis", "fit-friction", "close-loop")
+MATERIAL_SI = {"p1": "p1_N_per_mm", "p2": "p2_N_per_mm", "p3": "p3_Ns_per_mm", "p4": "p4_per_mm", "p5": "p5_s_per_mm"}
+# hidden.toml's effect parameters (the generator's units) → the registry's fields (SI) and the factor
+HIDDEN_TO_FIELD = {
+    ("maxwell2", "k3_N_per_mm"): ("maxwell2_k_N_per_m", 1e3),
+    ("maxwell2", "d3_Ns_per_mm"): ("maxwell2_d_Ns_per_m", 1e3),
+    ("drive_ripple", "ratio"): ("ripple_ratio", 1.0),
+    ("drive_ripple", "a"): ("ripple_amplitude", 1.0),
+}
+
+
+def _run(argv: list[str], log) -> float:
+    """Run a jaxchain command, its output to the log; the wall time in s."""
+    t0 = time.perf_counter()
+    log.write(f"$ {' '.join(argv)}\n")
+    log.flush()
+    proc = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} ended with exit code {proc.returncode} (see the log)")
+    return time.perf_counter() - t0
+
+
+def _row(ds, command, name, truth, fit, std=None, seconds=None) -> dict:
+    err = (fit - truth) / truth if truth not in (None, 0) and fit is not None else None
+    covered = (abs(fit - truth) <= 2 * std) if std is not None and fit is not None and truth is not None else None
+    return {"dataset": ds, "command": command, "parameter": name, "truth": truth, "fit": fit,
+            "pm_2sigma": None if std is None else 2 * std, "error_pct": None if err is None else 100 * err,
+            "truth_in_2sigma": covered, "seconds": seconds}
+
+
+def validate(data: Path, out: Path, only: tuple[str, ...]) -> pd.DataFrame:
+    rows: list[dict] = []
+    times_path = out / "times.json"
+    times = json.loads(times_path.read_text()) if times_path.exists() else {}
+    with open(out / "validation.log", "a", encoding="utf-8") as log:
+        for ds_dir in sorted(p for p in data.iterdir() if (p / "dataset.toml").exists()):
+            ds = ds_dir.name
+            truth = tomllib.loads((ds_dir / "truth.toml").read_text())
+            hidden = tomllib.loads((ds_dir / "hidden.toml").read_text()) if (ds_dir / "hidden.toml").exists() else {}
+            o = out / ds
+            hyst = o / "hysteresis" / "hysteresis_fit.json"
+            steps = {
+                "fit-hysteresis": (hyst, ["fit-hysteresis", str(ds_dir), "--out", str(o / "hysteresis")]),
+                "fit-friction": (o / "friction" / "friction_fit.json",
+                                 ["fit-friction", str(ds_dir), "--out", str(o / "friction"), "--hysteresis-fit", str(hyst)]),
+                "close-loop": (o / "close_loop" / "report.json", ["close-loop", str(ds_dir), "--out", str(o / "close_loop")]),
+            }
+            for command in COMMANDS:
+                result, args = steps[command]
+                if command in only and not result.exists():
+                    times[f"{ds}/{command}"] = _run([sys.executable, "-m", "jaxchain.cli", *args], log)
+                    times_path.write_text(json.dumps(times, indent=2))
+            if hyst.exists():
+                fit = json.loads(hyst.read_text())["params"]
+                for k, tk in MATERIAL_SI.items():
+                    rows.append(_row(ds, "fit-hysteresis", k, truth["material"][tk], fit[k]["value"], fit[k].get("std"),
+                                     times.get(f"{ds}/fit-hysteresis")))
+            fric = o / "friction" / "friction_fit.json"
+            if fric.exists():
+                for rail, r in json.loads(fric.read_text())["rails"].items():
+                    for k in ("mu0", "G_s_per_m", "H_m_per_N"):
+                        rows.append(_row(ds, "fit-friction", f"{rail}.{k}", truth["friction"][rail][k], r[k],
+                                         r.get("std", {}).get(k), times.get(f"{ds}/fit-friction")))
+            report = o / "close_loop" / "report.json"
+            if report.exists():
+                rep = json.loads(report.read_text())
+                sec = times.get(f"{ds}/close-loop")
+                fitted = rep.get("fitted", {})
+                for k, tk in MATERIAL_SI.items():
+                    if k in fitted.get("material", {}):
+                        rows.append(_row(ds, "close-loop", k, truth["material"][tk], fitted["material"][k], None, sec))
+                for rail, f in fitted.get("friction", {}).items():
+                    for k in ("mu0", "G_s_per_m", "H_m_per_N"):
+                        rows.append(_row(ds, "close-loop", f"{rail}.{k}", truth["friction"][rail][k], f[k], None, sec))
+                params = fitted.get("effect_params", {})
+                for eff in hidden.get("effect", []):
+                    for key, value in eff.items():
+                        field = HIDDEN_TO_FIELD.get((eff["kind"], key))
+                        if field is not None:
+                            rows.append(_row(ds, "close-loop", field[0], value * field[1], params.get(field[0]), None,
+                                             sec))
+                found = [e["name"] for e in rep.get("effects", [])]
+                kinds = [e["kind"] for e in hidden.get("effect", [])]
+                rows.append({"dataset": ds, "command": "close-loop", "parameter": "effects added",
+                             "truth": ", ".join(kinds) or "none", "fit": ", ".join(found) or "none", "seconds": sec})
+                lines = [f"{u.get('frequency_Hz', float('nan')):.1f} Hz ({u.get('order_of', '?')})"
+                         for u in rep.get("unexplained", [])]
+                rows.append({"dataset": ds, "command": "close-loop", "parameter": "unexplained lines",
+                             "truth": "", "fit": "; ".join(lines) or "none", "seconds": sec})
+    table = pd.DataFrame(rows)
+    table.to_csv(out / "validation.csv", index=False)
+    (out / "validation.md").write_text("# Truth against fit on the shared independent datasets\n\n"
+                                       + table.to_markdown(index=False, floatfmt=".4g") + "\n")
+    return table
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--only", nargs="*", choices=COMMANDS, default=list(COMMANDS), help="commands to run")
+    args = ap.parse_args()
+    if not args.data.is_dir():
+        ap.error(f"--data {args.data}: no such folder (the shared datasets)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    table = validate(args.data, args.out, tuple(args.only))
+    print(table.to_string(index=False))
+    print(f"wrote {args.out / 'validation.md'} and {args.out / 'validation.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
