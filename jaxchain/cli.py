@@ -30,6 +30,7 @@ def _add_simulate(sub) -> None:
 
 
 def _simulate(args) -> int:
+    from .errors import InputError, UnstableTimeStepError
     from .io import save_figure_atomic, write_csv_atomic
     from .rig import load_dataset
     from .simulate import simulate
@@ -38,18 +39,25 @@ def _simulate(args) -> int:
     measured = None
     if args.run_id is not None:
         if args.dataset is None:
-            raise SystemExit("--run needs --dataset")
+            raise InputError("--run", "needs --dataset, the folder whose runs.csv has the run")
+        given = [o for o in ("speed", "load", "rail", "teeth") if getattr(args, o) is not None]
+        if given:
+            raise InputError(f"--{given[0]}", "not with --run: the run fixes speed, load, rail and teeth")
         ds = load_dataset(args.dataset)
         try:
             run = ds.run(args.run_id)
         except KeyError as exc:
-            raise SystemExit(f"jaxchain simulate: error: {exc.args[0]}") from None
+            raise InputError("--run", exc.args[0]) from None
         measured = ds.record(args.run_id)
     elif args.speed is None or args.load is None:
-        raise SystemExit("give --run RUN_ID, or --speed and --load (and --rail, --teeth)")
-    res = simulate(args.dataset, args.params, run=run, speed_m_s=args.speed, load_kg=args.load, rail=args.rail,
-                   teeth=args.teeth, duration_s=args.duration, segment_links=args.segment_links, dt_s=args.dt,
-                   float64=args.float64)
+        raise InputError("--speed" if args.speed is None else "--load",
+                         "give --run RUN_ID (with --dataset), or --speed and --load (and --rail, --teeth)")
+    try:  # InputError's API names become the options' names in main
+        res = simulate(args.dataset, args.params, run=run, speed_m_s=args.speed, load_kg=args.load, rail=args.rail,
+                       teeth=args.teeth, duration_s=args.duration, segment_links=args.segment_links, dt_s=args.dt,
+                       float64=args.float64)
+    except UnstableTimeStepError as exc:
+        raise InputError("--dt", str(exc).replace("dt_s", "--dt")) from None
     rec = res.record
     if args.out:
         write_csv_atomic(rec[["time_s", "accel_m_s2", "speed_m_s", "drive_force_N"]], args.out)
@@ -84,8 +92,15 @@ def _subcommand_registrars():
     return mods
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (the usage is one ``--help`` away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jaxchain", description=__doc__)
+    parser = _Parser(prog="jaxchain", description=__doc__)
     parser.add_argument("--version", action="version", version=f"jaxchain {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_simulate(sub)
@@ -94,15 +109,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _user_error(exc: BaseException | str) -> str:
+    """One line saying what the user got wrong."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    return " ".join(str(exc).split())
+
+
 def main(argv: list[str] | None = None) -> int:
-    from .errors import DatasetError, SimulationDiverged, UnstableTimeStepError
+    """Run a subcommand. A user error (bad input, a stale resume state, an unstable step, a diverged run, a
+    file that cannot be read or written) is one line on stderr and exit code 2, in every subcommand."""
+    from .checks import CLI_OPTIONS
+    from .errors import DatasetError, InputError, SimulationDiverged, UnstableTimeStepError
+    from .resume import StaleStateError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (DatasetError, UnstableTimeStepError, SimulationDiverged) as exc:
-        print(f"jaxchain {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except InputError as exc:
+        message = _user_error(exc.renamed(CLI_OPTIONS))
+    except (DatasetError, UnstableTimeStepError, SimulationDiverged, StaleStateError, OSError) as exc:
+        message = _user_error(exc)
+    except SystemExit as exc:  # the subcommands' own refusals: SystemExit("what was wrong")
+        if not isinstance(exc.code, str):
+            raise
+        message = _user_error(exc.code)
+    print(f"jaxchain {args.command}: error: {message}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

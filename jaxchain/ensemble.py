@@ -16,11 +16,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+from jax.sharding import NamedSharding, PartitionSpec
 from scipy import signal
 from tqdm.auto import tqdm
 
+from . import checks, hosts
 from .drive import meshing_frequency
 from .engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
+from .errors import InputError
 from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel
 from .params import DriveParams, FrictionParams, ModelParams, ParameterSet, RunConditions, ZenerParams, load_params
 from .rig import Rig, load_rig
@@ -42,6 +45,10 @@ VARIANT_COLUMNS = {
     "k_D_N_per_m": "drive coupling stiffness, N/m", "c_D_Ns_per_m": "drive coupling damping, N·s/m",
 }
 """Columns a variant table may have (any subset); the rest comes from the base run and parameters."""
+
+RUN_COLUMN_CHECKS = {"speed_m_s": checks.speed, "load_kg": checks.load, "teeth": checks.teeth}
+"""The run conditions every variant must meet; the material and friction values are free (a fit or a stability
+map may try any finite value: a variant that diverges is flagged)."""
 
 HARMONICS = 3
 
@@ -78,13 +85,21 @@ def variant_params(pset: ParameterSet, base: dict, variants: pd.DataFrame) -> Mo
     def col(name, default):
         v = variants[name].to_numpy(dtype=float) if name in variants else np.full(B, float(default))
         if not np.all(np.isfinite(v)):
-            raise ValueError(f"variant column {name!r} has non-finite values")
+            raise InputError(name, f"variant column has non-finite values (row {int(np.argmin(np.isfinite(v)))})")
         return v
+
+    for name, check in RUN_COLUMN_CHECKS.items():  # reverse running, a 2-tooth sprocket: refused as in simulate
+        for i, x in enumerate(col(name, base[name])):
+            try:
+                check(name, x)
+            except InputError as exc:
+                raise InputError(name, f"variant row {i}: {exc.detail}") from None
 
     rails = variants["rail"].astype(str).to_numpy() if "rail" in variants else np.full(B, base["rail"])
     missing = sorted(set(rails) - set(pset.friction))
     if missing:
-        raise ValueError(f"rail(s) {missing} have no friction parameters (have {sorted(pset.friction)})")
+        raise InputError("rail", f"rail(s) {missing} have no friction parameters; expected one of "
+                                 f"{', '.join(sorted(pset.friction))}")
     per_rail = {k: np.array([float(getattr(pset.friction[r], k)) for r in rails]) for k in ("mu0", "G_s_per_m",
                                                                                             "H_m_per_N")}
     paper = pset.material.to_paper_units()
@@ -136,7 +151,9 @@ def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in
     """Simulate B variants (leaves of ``p`` shaped (B,)) and reduce them to metrics.
 
     The records never leave the device chunk by chunk in time: each 2 s slice
-    of all chunks is one compiled call, sharded over ``devices`` (default: all).
+    of all chunks is one compiled call, sharded over ``devices`` (default: all,
+    those of every process after :func:`jaxchain.hosts.initialize`; every process
+    then makes the same call and gets the whole result).
     """
     with jax.enable_x64(bool(float64)):
         dtype = jnp.float64 if float64 else jnp.float32
@@ -151,20 +168,23 @@ def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in
         slice_samples = max(1, int(round(CHUNK_S * fs)))
         pc = to_chunks(p, c, C, dtype)
         state = initial_chunks(model, c, C, logger_filter(fs, h).shape[0], dtype)
+        if any(d.process_index != jax.process_index() for d in mesh.devices.flat):  # several hosts
+            spread = NamedSharding(mesh, PartitionSpec("variants"))
+            pc, state = jax.tree_util.tree_map(lambda x: hosts.global_array(np.asarray(x), spread), (pc, state))
         step = chunked_advance(model, cfg, slice_samples, mesh)
         pieces: dict[str, list] = {}
         done = 1
         bar = tqdm(total=samples, initial=1, unit="sample", desc=f"ensemble of {B}", disable=not progress, leave=False)
         while done < samples:
-            state, out = step(pc, state, jnp.asarray(done - 1, jnp.int32))
+            state, out = step(pc, state, np.int32(done - 1))
             for k, v in out.items():
-                pieces.setdefault(k, []).append(np.asarray(v))  # (C, slice, c)
+                pieces.setdefault(k, []).append(hosts.to_host(v))  # (C, slice, c)
             done += slice_samples
             bar.update(min(slice_samples, samples - bar.n))
         bar.close()
         rec = {k: np.concatenate(v, axis=1).transpose(1, 0, 2).reshape(-1, C * c)[: samples - 1, :B]
                for k, v in pieces.items()}
-        first_bad = np.asarray(state.first_bad).reshape(-1)[:B]
+        first_bad = hosts.to_host(state.first_bad).reshape(-1)[:B]
     speed = np.broadcast_to(np.ravel(np.asarray(p.run.speed_m_s, float)), (B,))
     metrics, freq, psd = record_metrics(rec, speed, model.rig.pitch_m, fs, run_in_s)
     bad = first_bad >= 0

@@ -18,6 +18,23 @@ class DatasetError(ValueError):
         super().__init__(f"{place}: {message}")
 
 
+class InputError(ValueError):
+    """A run condition, option or parameter value outside its accepted range.
+
+    The message names the option (``--speed``, ``speed_m_s``, ``[run] teeth``) and
+    what is accepted, on one line.
+    """
+
+    def __init__(self, name: str, detail: str):
+        self.name = name
+        self.detail = detail
+        super().__init__(f"{name}: {detail}")
+
+    def renamed(self, names: dict[str, str]) -> InputError:
+        """The same error under the name ``names`` gives the option (``speed_m_s`` → ``--speed``)."""
+        return InputError(names.get(self.name, self.name), self.detail)
+
+
 class UnstableTimeStepError(ValueError):
     """A time step beyond the explicit stepper's stability limit was asked for."""
 

@@ -19,7 +19,9 @@ from typing import Any
 import jax
 import numpy as np
 
+from . import checks
 from .errors import DatasetError
+from .rig import MAX_MU
 
 
 @typing.dataclass_transform(frozen_default=True)
@@ -141,53 +143,67 @@ class ParameterSet:
     drive: DriveParams
 
     def for_run(self, speed_m_s: float, load_kg: float, rail: str, teeth: float) -> ModelParams:
-        """The model parameters of one run on ``rail``."""
-        if rail not in self.friction:
-            raise KeyError(f"rail {rail!r} has no friction parameters (have: {sorted(self.friction)})")
+        """The model parameters of one run on ``rail``.
+
+        Raises:
+            InputError: a condition out of range (:func:`jaxchain.checks.run_conditions`), or a
+                rail this set has no friction for.
+        """
+        speed_m_s, load_kg, teeth, rail = checks.run_conditions(speed_m_s, load_kg, teeth, rail, self.friction)
         return ModelParams(
             material=self.material,
             friction=self.friction[rail],
             drive=self.drive,
-            run=RunConditions(float(speed_m_s), float(load_kg), float(teeth)),
+            run=RunConditions(speed_m_s, load_kg, teeth),
         )
 
 
 _MATERIAL_KEYS = ("p1_N_per_mm", "p2_N_per_mm", "p3_Ns_per_mm", "p4_per_mm", "p5_s_per_mm")
 _FRICTION_KEYS = ("mu0", "G_s_per_m", "H_m_per_N")
+_MU_RANGE = {"low": 0.0, "high": MAX_MU}
 
 
-def _number(table: dict, key: str, file: Path, section: str, positive: bool = False) -> float:
+def _table(doc: dict, key: str, file: Path, default: dict | None = None) -> dict:
+    value = doc.get(key, default)
+    if not isinstance(value, dict):
+        raise DatasetError(file, f"[{key}]", "missing table" if value is None else f"expected a table, got {value!r}")
+    return value
+
+
+def _number(table: dict, key: str, file: Path, section: str, *, positive: bool = False,
+            low: float = -math.inf, high: float = math.inf) -> float:
     if key not in table:
         raise DatasetError(file, f"[{section}] {key}", "missing; expected a number")
-    value = table[key]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise DatasetError(file, f"[{section}] {key}", f"expected a finite number, got {value!r}")
+    raw = table[key]
+    numeric = isinstance(raw, int | float) and not isinstance(raw, bool)
+    value = float(raw) if numeric and abs(raw) < 1e308 else math.nan  # a huge TOML integer: no float
+    if not math.isfinite(value):
+        raise DatasetError(file, f"[{section}] {key}", f"expected a finite number, got {raw!r}")
     if positive and value <= 0:
         raise DatasetError(file, f"[{section}] {key}", f"expected a positive number, got {value!r}")
+    if not low <= value <= high:
+        raise DatasetError(file, f"[{section}] {key}", f"expected a number in [{low:g}, {high:g}], got {value!r}")
     return float(value)
 
 
 def parse_params(doc: dict, file: Path | str = "<params>") -> ParameterSet:
     """A :class:`ParameterSet` from a parsed params.toml document."""
     file = Path(file)
-    mat = doc.get("material")
-    if not isinstance(mat, dict):
-        raise DatasetError(file, "[material]", "missing table")
+    mat = _table(doc, "material", file)
     material = ZenerParams.from_paper_units(
-        *(_number(mat, k, file, "material", positive=k in ("p1_N_per_mm", "p2_N_per_mm", "p3_Ns_per_mm"))
+        *(_number(mat, k, file, "material", positive=k in ("p1_N_per_mm", "p2_N_per_mm", "p3_Ns_per_mm"),
+                  low=0.0 if k in ("p4_per_mm", "p5_s_per_mm") else -math.inf)
           for k in _MATERIAL_KEYS)
     )
-    for k in ("p4_per_mm", "p5_s_per_mm"):
-        if mat[k] < 0:
-            raise DatasetError(file, f"[material] {k}", f"expected ≥ 0, got {mat[k]!r}")
-    rails = doc.get("friction", {})
-    if not isinstance(rails, dict) or not rails:
-        raise DatasetError(file, "[friction.<rail>]", "expected at least one rail table")
+    rails = _table(doc, "friction", file, {})
+    if not rails or not all(isinstance(t, dict) for t in rails.values()):
+        raise DatasetError(file, "[friction.<rail>]", "expected at least one rail table, [friction.A] and so on")
     friction = {
-        str(name): FrictionParams(*(_number(t, k, file, f"friction.{name}") for k in _FRICTION_KEYS))
+        str(name): FrictionParams(*(_number(t, k, file, f"friction.{name}", **(_MU_RANGE if k == "mu0" else {}))
+                                    for k in _FRICTION_KEYS))
         for name, t in rails.items()
     }
-    drv = doc.get("drive", {})
+    drv = _table(doc, "drive", file, {})
     drive = DriveParams(
         _number(drv, "k_D_N_per_m", file, "drive", positive=True) if "k_D_N_per_m" in drv else 2.0e6,
         _number(drv, "c_D_Ns_per_m", file, "drive", positive=True) if "c_D_Ns_per_m" in drv else 400.0,
@@ -206,6 +222,8 @@ def load_params(path: str | Path | None = None) -> ParameterSet:
         raise DatasetError(path, None, "file not found") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(path, None, f"not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise DatasetError(path, None, f"cannot be read ({exc.strerror or exc})") from None
     return parse_params(doc, path)
 
 

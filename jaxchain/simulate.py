@@ -17,7 +17,8 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from .errors import SimulationDiverged, UnstableTimeStepError
+from . import checks
+from .errors import InputError, SimulationDiverged, UnstableTimeStepError
 from .linear import STEP_SAFETY, highest_angular_frequency
 from .model import ChainModel, build_model
 from .params import ModelParams, ParameterSet, load_params
@@ -57,23 +58,52 @@ class SimulationResult:
     energy: dict | None = None
 
 
-@functools.lru_cache(maxsize=32)
 def cached_model(rig: Rig, segment_links: int) -> ChainModel:
-    """The static model of a rig, built once (so compiled code is reused)."""
+    """The static model of a rig, built once (so compiled code is reused).
+
+    Raises:
+        InputError: ``segment_links`` is not a whole number that divides the links into ≥ 6 segments.
+    """
+    k = checks.whole("segment_links", segment_links, low=1)
+    try:
+        return _cached_model(rig, k)
+    except ValueError as exc:  # build_model's message says which values would do
+        raise InputError("segment_links", str(exc)) from None
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_model(rig: Rig, segment_links: int) -> ChainModel:
     return build_model(rig, segment_links)
+
+
+def step_ladder(needed: float) -> int:
+    """The smallest step count per sample ≥ ``needed`` on a fixed ladder: 1 … 8, then m·2^e (m = 4 … 7).
+
+    The step follows from the parameter values only through this rung, so new values
+    (a fit's next stiffness, a sweep's next chunk) reuse the compiled step unless the
+    chain's highest eigenfrequency moves to another rung; a rung costs at most 25 % more
+    steps than the fewest stable ones.
+    """
+    n = max(1, math.ceil(needed - 1e-9))
+    if n <= 8:
+        return n
+    e = n.bit_length() - 3
+    return -(-n // (1 << e)) << e
 
 
 def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = None) -> tuple[float, int, float]:
     """The integration step: (dt, steps per sensor sample, stability limit).
 
-    Without ``dt_s``: STEP_SAFETY × 2/ω_max, rounded down to a whole number of
-    steps per sensor sample.  A requested ``dt_s`` beyond the limit is refused.
+    Without ``dt_s``: the sensor period over the :func:`step_ladder` rung of the
+    steps that STEP_SAFETY × 2/ω_max needs.  A requested ``dt_s`` beyond the limit
+    is refused; one within it is rounded down to a whole number of steps per sample.
     """
     limit = 2.0 / highest_angular_frequency(model, p)
     period = 1.0 / model.rig.sample_rate_hz
     if dt_s is None:
-        dt_s = STEP_SAFETY * limit
-    elif dt_s > limit:
+        steps = step_ladder(period / (STEP_SAFETY * limit))
+        return period / steps, steps, limit
+    if dt_s > limit:
         raise UnstableTimeStepError(
             f"time step {dt_s:.3g} s exceeds the stability limit {limit:.3g} s of this chain "
             f"(highest eigenfrequency {1 / (math.pi * limit):.4g} Hz for {model.segments} segments); "
@@ -131,8 +161,8 @@ def run_model(model: ChainModel, p: ModelParams, duration_s: float, *, dt_s: flo
         SimulationDiverged: a non-finite value appeared (``check_finite``); the
             message gives the time, the link and (for a batch) the variant.
     """
-    if duration_s <= 0:
-        raise ValueError(f"duration_s must be positive, got {duration_s}")
+    duration_s = checks.duration("duration_s", duration_s, model.rig.sample_rate_hz)
+    dt_s = checks.time_step("dt_s", dt_s, model.rig.sample_rate_hz)
     with jax.enable_x64(bool(float64)):
         return _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite,
                     frozenset(effects))
@@ -223,14 +253,14 @@ def simulate(rig: Rig | str | None = None, params: ParameterSet | str | None = N
     pset = params if isinstance(params, ParameterSet) else load_params(params)
     if isinstance(run, str):
         if dataset_dir is None:
-            raise ValueError("a run id needs a dataset folder as rig")
+            raise InputError("run", "a run id needs a dataset folder as rig")
         from .rig import load_dataset
 
         run = load_dataset(dataset_dir).run(run)
     if run is not None:
         speed_m_s, load_kg, rail, teeth = run.speed_m_s, run.load_kg, run.rail, run.teeth
     if speed_m_s is None or load_kg is None:
-        raise ValueError("give a run, or speed_m_s and load_kg")
+        raise InputError("speed_m_s" if speed_m_s is None else "load_kg", "give a run, or speed_m_s and load_kg")
     rail = rail if rail is not None else next(iter(pset.friction))
     teeth = teeth if teeth is not None else rig_obj.teeth
     p = pset.for_run(speed_m_s, load_kg, rail, teeth)
