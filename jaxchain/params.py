@@ -160,7 +160,6 @@ class ParameterSet:
 
 _MATERIAL_KEYS = ("p1_N_per_mm", "p2_N_per_mm", "p3_Ns_per_mm", "p4_per_mm", "p5_s_per_mm")
 _FRICTION_KEYS = ("mu0", "G_s_per_m", "H_m_per_N")
-_MU_RANGE = {"low": 0.0, "high": MAX_MU}
 
 
 def _table(doc: dict, key: str, file: Path, default: dict | None = None) -> dict:
@@ -199,8 +198,8 @@ def parse_params(doc: dict, file: Path | str = "<params>") -> ParameterSet:
     if not rails or not all(isinstance(t, dict) for t in rails.values()):
         raise DatasetError(file, "[friction.<rail>]", "expected at least one rail table, [friction.A] and so on")
     friction = {
-        str(name): FrictionParams(*(_number(t, k, file, f"friction.{name}", **(_MU_RANGE if k == "mu0" else {}))
-                                    for k in _FRICTION_KEYS))
+        str(name): FrictionParams(*(_number(t, k, file, f"friction.{name}", low=0.0 if k == "mu0" else -math.inf,
+                                            high=MAX_MU if k == "mu0" else math.inf) for k in _FRICTION_KEYS))
         for name, t in rails.items()
     }
     drv = _table(doc, "drive", file, {})
