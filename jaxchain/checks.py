@@ -87,7 +87,7 @@ def load(name: str, value: Any) -> float:
     return number(name, value, low=0.0, unit="kg")
 
 
-def teeth(name: str, value: Any) -> float:
+def sprocket_teeth(name: str, value: Any) -> float:
     """Drive sprocket teeth: ≥ MIN_TEETH (a real number is allowed: the polygon effect is smooth in it)."""
     return number(name, value, low=MIN_TEETH, why=" teeth (a real number is allowed)")
 
@@ -97,7 +97,7 @@ def run_conditions(speed_m_s: Any, load_kg: Any, teeth: Any, rail: Any,
     """The conditions of one run checked: (speed, load, teeth, rail), errors named as in the Python API."""
     return (speed("speed_m_s", speed_m_s),
             load("load_kg", load_kg),
-            teeth("teeth", teeth),
+            sprocket_teeth("teeth", teeth),
             choice("rail", rail, rails))
 
 

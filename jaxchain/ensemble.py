@@ -46,7 +46,7 @@ VARIANT_COLUMNS = {
 }
 """Columns a variant table may have (any subset); the rest comes from the base run and parameters."""
 
-RUN_COLUMN_CHECKS = {"speed_m_s": checks.speed, "load_kg": checks.load, "teeth": checks.teeth}
+RUN_COLUMN_CHECKS = {"speed_m_s": checks.speed, "load_kg": checks.load, "teeth": checks.sprocket_teeth}
 """The run conditions every variant must meet; the material and friction values are free (a fit or a stability
 map may try any finite value: a variant that diverges is flagged)."""
 

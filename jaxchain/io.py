@@ -43,3 +43,19 @@ def save_figure_atomic(fig, path: Path, dpi: int = 120) -> None:
     fmt = Path(path).suffix.lstrip(".") or "png"
     _atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
     plt.close(fig)
+
+
+def write_parquet_atomic(df, path: Path) -> None:
+    """Write a DataFrame as parquet atomically (no index)."""
+    _atomic(path, lambda tmp: df.to_parquet(tmp, index=False))
+
+
+def save_npz_atomic(path: Path, **arrays) -> None:
+    """Save arrays as an .npz atomically (``np.savez`` to a file object, so the name stays as given)."""
+    import numpy as np
+
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    _atomic(path, write)

@@ -1,22 +1,28 @@
 """Ensembles: a variant in a batch is the same run as alone; bad variants are flagged; sweeps resume;
 several devices give the same results as one."""
 
+import dataclasses
+import importlib
 import json
+import math
 import os
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+import jaxchain
 from jaxchain import build_model, load_params, load_rig
 from jaxchain.ensemble import ensemble, run_ensemble, variant_params
-from jaxchain.simulate import run_model
-from jaxchain.sweep import run_sweep
+from jaxchain.resume import StaleStateError
+from jaxchain.simulate import run_model, step_ladder
+from jaxchain.sweep import chunk_done, run_sweep
 
 RIG = load_rig()
 PSET = load_params()
@@ -40,15 +46,17 @@ def test_variant_in_batch_equals_single_run():
 def test_diverging_variant_is_flagged_and_others_untouched():
     model = build_model(RIG, 10)
     rows = pd.DataFrame({"p3_Ns_per_mm": [1000.0, -25.0, 1000.0], "speed_m_s": [0.1, 0.1, 0.2]})
-    res = run_ensemble(model, variant_params(PSET, BASE, rows), 3.0, run_in_s=1.0, progress=False)
+    # float64: in float32 a variant's last digits depend on its batch neighbours (issue 16), diverging or not
+    res = run_ensemble(model, variant_params(PSET, BASE, rows), 3.0, run_in_s=1.0, progress=False, float64=True)
     assert list(res.metrics.diverged) == [False, True, False]
     assert np.isnan(res.metrics.accel_rms_m_s2[1]) and 0 < res.metrics.diverged_at_s[1] < 3.0
     alone = run_ensemble(model, variant_params(PSET, BASE, rows.iloc[[0, 2]]), 3.0, run_in_s=1.0,
-                         progress=False, dt_s=res.dt_s)
+                         progress=False, dt_s=res.dt_s, float64=True)
     np.testing.assert_allclose(res.metrics.accel_rms_m_s2[[0, 2]], alone.metrics.accel_rms_m_s2, rtol=1e-5)
 
 
 def test_new_parameter_values_do_not_recompile(monkeypatch):
+    """Without a pinned dt_s: new speeds, friction, stiffness (±10 %), damping and drive values reuse the trace."""
     import jaxchain.engine as engine
 
     traces = []
@@ -59,10 +67,33 @@ def test_new_parameter_values_do_not_recompile(monkeypatch):
                          run_in_s=1.0, progress=False, chunk=2)
     traced = len(traces)
     rows = pd.DataFrame({"speed_m_s": [0.12, 0.22], "mu0": [0.15, 0.3], "stiffness_scale": [0.9, 1.1],
-                         "teeth": [9.0, 14.0]})
-    run_ensemble(model, variant_params(PSET, BASE, rows), 2.5, run_in_s=1.0, progress=False, chunk=2,
-                 dt_s=first.dt_s)
+                         "teeth": [9.0, 14.0], "p3_Ns_per_mm": [700.0, 1300.0], "k_D_N_per_m": [1.9e6, 2.1e6]})
+    again = run_ensemble(model, variant_params(PSET, BASE, rows), 2.5, run_in_s=1.0, progress=False, chunk=2)
     assert traced >= 1 and len(traces) == traced  # same shapes, new values: no new trace
+    assert again.dt_s == first.dt_s
+
+
+def test_simulate_does_not_recompile_for_a_new_stiffness(monkeypatch):
+    simulate_module = importlib.import_module("jaxchain.simulate")  # the package exports the function of that name
+    traces = []
+    original = simulate_module.advance
+    monkeypatch.setattr(simulate_module, "advance", lambda *a, **k: traces.append(1) or original(*a, **k))
+    model = build_model(RIG, 10)
+    base = PSET.for_run(0.15, 20.0, "A", 12)
+    dts = []
+    for scale in (1.0, 0.93, 1.08):
+        dts.append(run_model(model, dataclasses.replace(base, stiffness_scale=scale), 0.2, progress=False).dt_s)
+        if scale == 1.0:
+            traced = len(traces)
+    assert traced >= 1 and len(traces) == traced and len(set(dts)) == 1
+
+
+@pytest.mark.parametrize("needed", [0.3, 1.0, 7.9, 8.0, 8.01, 9.0, 11.2, 16.0, 27.5, 28.0, 29.0, 100.0, 1000.3])
+def test_step_ladder_is_stable_and_at_most_a_quarter_above_the_fewest_steps(needed):
+    rung = step_ladder(needed)
+    fewest = math.ceil(needed - 1e-9)
+    assert rung >= fewest and (rung == fewest if needed <= 8 else rung <= 1.25 * fewest)
+    assert step_ladder(rung) == rung  # a rung is its own rung: values between two rungs share the upper one
 
 
 _DEVICE_SCRIPT = textwrap.dedent("""
@@ -115,9 +146,9 @@ def test_sweep_resumes_after_kill_without_recomputing(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert first.exists()
-    manifest = json.loads((out / "manifest.json").read_text())
-    assert 1 <= len(manifest["done"]) < 4
-    stamps = {i: (out / "chunks" / f"chunk_{i:05d}.parquet").stat().st_mtime_ns for i in manifest["done"]}
+    done = [i for i in range(4) if chunk_done(out, i)]
+    assert 1 <= len(done) < 4
+    stamps = {i: (out / "chunks" / f"chunk_{i:05d}.parquet").stat().st_mtime_ns for i in done}
     resumed = run_sweep(cfg, out, progress=False)
     for i, stamp in stamps.items():  # finished chunks were not recomputed
         assert (out / "chunks" / f"chunk_{i:05d}.parquet").stat().st_mtime_ns == stamp
@@ -126,10 +157,29 @@ def test_sweep_resumes_after_kill_without_recomputing(tmp_path):
     pd.testing.assert_frame_equal(resumed, fresh)
 
 
-def test_sweep_refuses_a_changed_config_in_the_same_folder(tmp_path):
+def test_sweep_refuses_a_changed_config_in_the_same_folder_naming_what_differs(tmp_path):
     cfg = tmp_path / "sweep.toml"
     cfg.write_text(SWEEP.replace("num = 8", "num = 2"))
-    run_sweep(cfg, tmp_path / "out", progress=False)
+    first = run_sweep(cfg, tmp_path / "out", progress=False)
     cfg.write_text(SWEEP.replace("num = 8", "num = 3"))
-    with pytest.raises(RuntimeError, match="different config"):
+    with pytest.raises(StaleStateError, match=r"input config changed; option variants 4 → 6.*--restart"):
+        run_sweep(cfg, tmp_path / "out", progress=False)
+    cfg.write_text(SWEEP.replace("num = 8", "num = 2").replace("duration_s = 3.0", "duration_s = 2.5"))
+    with pytest.raises(StaleStateError, match=r"option duration_s 3\.0 → 2\.5"):
+        run_sweep(cfg, tmp_path / "out", progress=False)
+    again = run_sweep(cfg, tmp_path / "out", progress=False, restart=True)  # --restart: computed anew
+    assert len(again) == len(first) == 4 and not again.accel_rms_m_s2.equals(first.accel_rms_m_s2)
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["format"] == "jaxchain-resume/1" and manifest["fingerprint"]["options"]["duration_s"] == 2.5
+
+
+def test_sweep_refuses_a_changed_params_file(tmp_path):
+    params = tmp_path / "params.toml"
+    params.write_text((Path(jaxchain.__file__).parent / "data" / "default_params.toml").read_text())
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text('[rig]\nparams = "params.toml"\n' + SWEEP.replace("num = 8", "num = 2").replace("teeth = [8, 16]",
+                                                                                                  "teeth = [8]"))
+    run_sweep(cfg, tmp_path / "out", progress=False)
+    params.write_text(params.read_text().replace("mu0 = 0.18", "mu0 = 0.2"))
+    with pytest.raises(StaleStateError, match="input params changed"):
         run_sweep(cfg, tmp_path / "out", progress=False)

@@ -40,7 +40,7 @@ from jaxchain import build_model, io, load_params, load_rig  # noqa: E402
 from jaxchain.ensemble import run_ensemble, variant_params  # noqa: E402
 from jaxchain.params import ZenerParams  # noqa: E402
 from jaxchain.rig import DEFAULT_RIG_PATH  # noqa: E402
-from jaxchain.sweep import run_sweep  # noqa: E402
+from jaxchain.sweep import chunk_done, run_sweep  # noqa: E402
 
 KILL_SEED = 20261213
 CYCLES: dict[str, int] = {}
@@ -140,11 +140,7 @@ def test_sweep_killed_at_random_points_resumes_to_the_uninterrupted_result(forks
     out = tmp_path / "killed"
 
     def finished() -> list[Path]:
-        try:
-            done = json.loads((out / "manifest.json").read_text())["done"]
-        except (OSError, ValueError, KeyError):
-            return []
-        return [out / "chunks" / f"chunk_{i:05d}.parquet" for i in done]
+        return [out / "chunks" / f"chunk_{i:05d}.parquet" for i in range(5) if chunk_done(out, i)]
 
     rng = np.random.default_rng(KILL_SEED)
     killed = run_with_kills(forkserver, ["sweep", str(cfg), "--out", str(out)], finished, units=5, kills=3, rng=rng,
