@@ -47,16 +47,20 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     if coordinator == "auto":
         jax.distributed.initialize()
         return jax.process_count() > 1
-    n = checks.whole("--num-processes", num_processes if num_processes is not None
-                     else os.environ.get(ENV["num_processes"]), low=1)
-    i = checks.whole("--process-id", process_id if process_id is not None
-                     else os.environ.get(ENV["process_id"]), low=0, high=n - 1)
     host, _, port = coordinator.rpartition(":")
-    if not host:
-        raise InputError("--coordinator", f"expected HOST:PORT of process 0, got {coordinator!r}")
-    checks.whole("--coordinator port", port, low=1, high=65535)
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError("--coordinator", f"expected HOST:PORT of process 0 (port 1 … 65535), got {coordinator!r}")
+    n = checks.whole("--num-processes", _given("num_processes", num_processes), low=1)
+    i = checks.whole("--process-id", _given("process_id", process_id), low=0, high=n - 1)
     jax.distributed.initialize(coordinator_address=coordinator, num_processes=n, process_id=i)
     return n > 1
+
+
+def _given(name: str, value: int | None) -> int | str:
+    value = value if value is not None else os.environ.get(ENV[name])
+    if value is None:
+        raise InputError(f"--{name.replace('_', '-')}", f"needed with --coordinator (or set ${ENV[name]})")
+    return value
 
 
 def is_main() -> bool:
