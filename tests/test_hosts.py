@@ -77,8 +77,8 @@ def test_two_processes_share_a_sweep_and_an_ensemble(tmp_path):
     coordinator = f"127.0.0.1:{_free_port()}"
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
     procs = [subprocess.Popen([sys.executable, "-c", _PROCESS, str(cfg), str(out), str(tmp_path / f"p{i}.json"),
-                               coordinator, str(i), json.dumps(ENSEMBLE_SPEEDS)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True) for i in range(2)]
+                               coordinator, str(i), json.dumps(ENSEMBLE_SPEEDS)], env=env, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for i in range(2)]
     try:
         logs = [p.communicate(timeout=300)[0] for p in procs]
     finally:
