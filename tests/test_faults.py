@@ -278,17 +278,21 @@ def test_a_crash_inside_a_checkpoint_write_leaves_no_batch_file(tmp_path, monkey
 
 
 def test_diverging_variants_in_a_large_ensemble_are_flagged_one_by_one():
+    """4096 variants, 48 of them diverging: those are flagged, and every other variant's metrics and spectrum equal
+    (to 1e-5) those of a run of the healthy variants alone, at other batch positions and in a batch of another
+    size.  In float64: in float32 a variant's last digits depend on its batch neighbours (issue 16), which would
+    blur what this proves, that a diverging variant leaks nothing into the others."""
     rig, pset = load_rig(), load_params()
     model = build_model(rig, 54)  # 10 segments: a tiny model, many variants
     rng = np.random.default_rng(3)
-    n = 512
+    n = 4096
     rows = pd.DataFrame({"speed_m_s": rng.uniform(0.05, 0.3, n), "c_D_Ns_per_m": np.full(n, 400.0),
                          "stiffness_scale": np.ones(n)})
-    bad = np.sort(rng.choice(n, 24, replace=False))
-    rows.loc[bad[:12], "c_D_Ns_per_m"] = -5000.0  # negative damping of the drive coupling
-    rows.loc[bad[12:], "stiffness_scale"] = -1.0  # negative chain stiffness
+    bad = np.sort(rng.choice(n, 48, replace=False))
+    rows.loc[bad[:24], "c_D_Ns_per_m"] = -5000.0  # negative damping of the drive coupling
+    rows.loc[bad[24:], "stiffness_scale"] = -1.0  # negative chain stiffness
     base = {"speed_m_s": 0.15, "load_kg": 20.0, "rail": "A", "teeth": 12}
-    res = run_ensemble(model, variant_params(pset, base, rows), 0.6, run_in_s=0.2, progress=False)
+    res = run_ensemble(model, variant_params(pset, base, rows), 0.6, run_in_s=0.2, progress=False, float64=True)
     m = res.metrics
     flagged = np.flatnonzero(m.diverged)
     assert set(flagged) == set(bad)
@@ -298,9 +302,11 @@ def test_diverging_variants_in_a_large_ensemble_are_flagged_one_by_one():
     good = np.setdiff1d(np.arange(n), bad)
     assert m.loc[good, values].notna().all().all() and (m.diverged_reason[good] == "").all()
     alone = run_ensemble(model, variant_params(pset, base, rows.iloc[good]), 0.6, run_in_s=0.2, progress=False,
-                         dt_s=res.dt_s)
-    np.testing.assert_allclose(m.accel_rms_m_s2[good], alone.metrics.accel_rms_m_s2, rtol=1e-5)
-    np.testing.assert_allclose(m.mean_drive_force_N[good], alone.metrics.mean_drive_force_N, rtol=1e-5)
+                         dt_s=res.dt_s, float64=True)
+    assert not alone.metrics.diverged.any()
+    for c in values:
+        np.testing.assert_allclose(m.loc[good, c], alone.metrics[c], rtol=1e-5, atol=1e-12, err_msg=c)
+    np.testing.assert_allclose(res.psd[good], alone.psd, rtol=1e-5, atol=1e-12 * alone.psd.max())
 
 
 def test_report_kill_and_resume_cycles():
