@@ -66,8 +66,8 @@ from . import checks, hosts
 from .ensemble import VARIANT_COLUMNS, run_ensemble, variant_params
 from .errors import DatasetError, InputError
 from .io import save_npz_atomic, write_parquet_atomic
-from .model import RECOMMENDED_SEGMENT_LINKS
-from .params import load_params
+from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel
+from .params import ModelParams, ParameterSet, load_params
 from .resume import Fingerprint, ResumeState
 from .rig import MAX_MU, load_rig
 from .simulate import cached_model, choose_time_step
@@ -244,6 +244,35 @@ def chunk_done(out: Path, i: int) -> bool:
     return all(f.exists() for f in _chunk_files(out, i))
 
 
+@dataclasses.dataclass(frozen=True)
+class SweepPlan:
+    """What a config means on its rig and parameters: the model, the base run, all variants' parameters."""
+
+    model: ChainModel
+    pset: ParameterSet
+    base: dict
+    params: ModelParams
+
+
+def plan_sweep(cfg: SweepConfig) -> SweepPlan:
+    """Load the rig and parameters a config names and check the config against them (nothing is simulated).
+
+    Raises:
+        DatasetError: a bad dataset or params file, or a value they refuse (a rail without friction
+            parameters, segment_links that do not divide the chain), named as in the config.
+    """
+    rig = load_rig(cfg.dataset)
+    pset = load_params(cfg.params)
+    run = cfg.run
+    base = {"speed_m_s": run["speed_m_s"], "load_kg": run["load_kg"], "rail": run["rail"] or next(iter(pset.friction)),
+            "teeth": run["teeth"] if run["teeth"] is not None else rig.teeth}
+    try:
+        return SweepPlan(cached_model(rig, run["segment_links"]), pset, base, variant_params(pset, base, cfg.variants))
+    except InputError as exc:  # a value the rig or the parameters refuse: named as in the config
+        where = f"[grid/list/random] {exc.name}" if exc.name in cfg.variants else f"[run] {exc.name}"
+        raise DatasetError(cfg.path, where, exc.detail) from None
+
+
 def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bool = True,
               restart: bool = False) -> pd.DataFrame:
     """Run (or resume) a sweep; returns all metrics once every chunk is done.
@@ -257,17 +286,8 @@ def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bo
     """
     cfg = config if isinstance(config, SweepConfig) else load_sweep_config(config)
     out = Path(out)
-    rig = load_rig(cfg.dataset)
-    pset = load_params(cfg.params)
-    run = cfg.run
-    base = {"speed_m_s": run["speed_m_s"], "load_kg": run["load_kg"], "rail": run["rail"] or next(iter(pset.friction)),
-            "teeth": run["teeth"] if run["teeth"] is not None else rig.teeth}
-    try:
-        model = cached_model(rig, run["segment_links"])
-        everything = variant_params(pset, base, cfg.variants)
-    except InputError as exc:  # a value the rig or the parameters refuse: named as in the config
-        raise DatasetError(cfg.path, f"[run] {exc.name}" if exc.name in RUN_DEFAULTS else exc.name,
-                           exc.detail) from None
+    plan = plan_sweep(cfg)
+    model, pset, base, run = plan.model, plan.pset, plan.base, cfg.run
     n, size = len(cfg.variants), run["chunk_variants"]
     chunks = -(-n // size)
     manifest = out / "manifest.json"
@@ -282,7 +302,7 @@ def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bo
         if not state.resumed:
             # one step for all variants, so a variant's result does not depend on its chunk
             state.update_many({"variants": n, "chunk_variants": size, "chunks": chunks,
-                               "dt_s": choose_time_step(model, everything)[0]})
+                               "dt_s": choose_time_step(model, plan.params)[0]})
         (out / "chunks").mkdir(parents=True, exist_ok=True)
     hosts.barrier("sweep: manifest written")
     if not hosts.is_main():

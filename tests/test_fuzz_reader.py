@@ -1,4 +1,5 @@
-"""Property-based fuzzing of the dataset reader (jaxchain.rig, fitting.hysteresis_data).
+"""Property-based fuzzing of the dataset reader (jaxchain.rig, fitting.hysteresis_data) and of the other doors:
+``jaxchain simulate``'s options, params.toml files and sweep configs (at the end of this file).
 
 A small valid dataset (the structure of rig-baseline: dataset.toml, runs.csv,
 runs/<run_id>.csv, friction.csv, hysteresis.csv) is generated afresh for every
@@ -20,6 +21,7 @@ from __future__ import annotations
 import collections
 import math
 import os
+import random
 import re
 import shutil
 import tempfile
@@ -27,6 +29,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
@@ -435,6 +438,311 @@ def test_damaged_bytes_load_correctly_or_name_file_and_place(workdir, data, choi
     (root / rel).write_bytes(raw)
     files[rel] = raw
     check_property(root, files, "bytes")
+
+
+# ------------------------------------------------------------------ the command line, params.toml and sweep configs
+#
+# The same property at the other doors: ``jaxchain simulate``'s options, a params.toml, a sweep config.  The
+# accepted ranges are written here again, independently of jaxchain.checks, as the oracle.
+
+FS_HZ = 500.0  # the built-in rig's sensor rate
+DIVISORS_540 = [k for k in range(1, 541) if 540 % k == 0 and 540 // k >= 6]
+
+_coins = st.integers(0, 2**32 - 1).map(random.Random)
+"""A seeded coin: hypothesis' own choices favour edge values, which would make "rarely" mean "often"."""
+
+
+@st.composite
+def _mostly(draw, valid: st.SearchStrategy, bad: st.SearchStrategy):
+    """A valid value seven times in eight, else a bad one."""
+    return draw(bad if draw(_coins).random() < 0.125 else valid)
+
+
+def _as_float(text: str | None) -> float | None:
+    try:
+        return float(text) if text is not None else None
+    except ValueError:
+        return None
+
+
+def _as_int(text: str | None) -> int | None:
+    try:
+        return int(text) if text is not None else None
+    except ValueError:
+        return None
+
+
+def cli_problems(opts: dict[str, str]) -> set[str]:
+    """The options of ``jaxchain simulate`` that a correct CLI must refuse (an empty set: the run is valid)."""
+    bad = set()
+    speed, load = _as_float(opts.get("--speed")), _as_float(opts.get("--load"))
+    if speed is None or not 0 < speed <= 10:  # missing, not a number, NaN, reverse, too fast
+        bad.add("--speed")
+    if load is None or not 0 <= load < math.inf:
+        bad.add("--load")
+    if "--rail" in opts and opts["--rail"] not in ("A", "B"):
+        bad.add("--rail")
+    if "--teeth" in opts and not (_as_int(opts["--teeth"]) is not None and _as_int(opts["--teeth"]) >= 6):
+        bad.add("--teeth")
+    duration = _as_float(opts.get("--duration", "60"))
+    if duration is None or not 2 / FS_HZ <= duration <= 3600:
+        bad.add("--duration")
+    if _as_int(opts.get("--segment-links", "1")) not in DIVISORS_540:
+        bad.add("--segment-links")
+    dt = _as_float(opts["--dt"]) if "--dt" in opts else 1e-5
+    if dt is None or not 1 / (4096 * FS_HZ) <= dt <= 5e-5:  # 5e-5 s: below every stability limit here
+        bad.add("--dt")
+    return bad
+
+
+def _junk() -> st.SearchStrategy[str]:
+    return st.one_of(st.text(alphabet="-+.e0123456789abinfNaA ", max_size=6),
+                     st.floats(allow_nan=True, allow_infinity=True).map(repr))
+
+
+CLI_VALUES = {
+    "--speed": (st.floats(1e-3, 0.4).map(repr), st.one_of(st.sampled_from(["-0.2", "0", "220", "nan", "inf"]),
+                                                           _junk())),
+    "--load": (st.floats(0, 200).map(repr), st.one_of(st.sampled_from(["-50", "inf", "1e400"]), _junk())),
+    "--rail": (st.sampled_from(["A", "B"]), st.sampled_from(["Q", "", "a", "A "])),
+    "--teeth": (st.integers(6, 40).map(str), st.sampled_from(["2", "-3", "0", "5", "12.5", "x"])),
+    "--duration": (st.floats(0.004, 0.05).map(repr), st.sampled_from(["0", "-1", "0.001", "1e9", "nan", "x"])),
+    "--segment-links": (st.sampled_from(["54", "90"]), st.sampled_from(["7", "0", "-3", "540", "91", "2.5"])),
+    "--dt": (st.just("1e-5"), st.sampled_from(["1", "1e-12", "-1e-5", "0", "nan", "x"])),
+}
+"""(valid, refused) values of each option: small models and short runs, wrong values and junk text."""
+CLI_MOSTLY = ("--speed", "--load")
+"""Nearly always given (now and then left out: the error must say so); the others but two given half of the time."""
+CLI_ALWAYS = ("--duration", "--segment-links")
+"""Always given, so that a valid run is short and small (10 or 6 segments, 2 to 25 samples)."""
+
+
+@SETTINGS
+@given(choice=st.data())
+def test_simulate_options_run_or_name_the_option(workdir, choice):
+    """Exit 0 and a record of the right length, or exit 2 with one line naming an option that is wrong."""
+    import contextlib
+    import io
+
+    from jaxchain.cli import main
+
+    draw = choice.draw
+    coin = draw(_coins)
+    opts = {o: draw(_mostly(*v)) for o, v in CLI_VALUES.items()
+            if o in CLI_ALWAYS or coin.random() < (0.97 if o in CLI_MOSTLY else 0.5)}
+    out = workdir / "cli.csv"
+    out.unlink(missing_ok=True)
+    argv = ["simulate", *(f"{o}={v}" for o, v in opts.items()), f"--out={out}"]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse
+            rc = exc.code
+    bad = cli_problems(opts)
+    EXAMPLES["cli"] += 1
+    message = err.getvalue()
+    if rc == 0:
+        assert not bad, f"{argv} ran, but {sorted(bad)} should have been refused"
+        rec = pd.read_csv(out)
+        assert len(rec) == round(float(opts["--duration"]) * FS_HZ) and np.isfinite(rec.to_numpy()).all()
+        EXAMPLES["cli: ran"] += 1
+        return
+    assert rc == 2 and bad, f"{argv}: exit {rc} though valid: {message}"
+    assert message.startswith("jaxchain simulate: error: ") and message.count("\n") == 1, message
+    assert any(o in message for o in bad), f"{argv}: {message!r} names none of {sorted(bad)}"
+    EXAMPLES["cli: refused"] += 1
+
+
+def _toml_key(k: str) -> str:
+    return '"' + k.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def nested_toml(doc: dict, prefix: str = "") -> str:
+    """TOML text of nested tables (sub-tables as [a."b"] headers; dicts inside values as inline tables)."""
+    scalars = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    text = (f"[{prefix}]\n" if prefix else "") + "".join(line + "\n" for line in scalars)
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            text += "\n" + nested_toml(v, f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k))
+    return text
+
+
+junk_value = st.one_of(st.text(st.characters(min_codepoint=32, max_codepoint=126), max_size=3), st.booleans(),
+                       st.integers(-10**20, 10**20),
+                       st.floats(allow_nan=True, allow_infinity=True), st.lists(st.integers(-3, 3), max_size=2),
+                       st.fixed_dictionaries({"mu0": st.integers(0, 1)}))
+
+
+@st.composite
+def params_docs(draw) -> dict:
+    """A params.toml document, valid or with one to three places mutated."""
+    doc = {"material": {k: draw(st.floats(1e-3, 5e3)) for k in ("p1_N_per_mm", "p2_N_per_mm", "p3_Ns_per_mm")}
+           | {k: draw(st.floats(0, 10)) for k in ("p4_per_mm", "p5_s_per_mm")},
+           "friction": {r: {"mu0": draw(st.floats(0, 5)), "G_s_per_m": draw(finite), "H_m_per_N": draw(finite)}
+                        for r in draw(st.lists(st.sampled_from(["A", "B", "rail 2"]), min_size=1, max_size=3,
+                                               unique=True))}}
+    if draw(st.booleans()):
+        doc["drive"] = {"k_D_N_per_m": draw(st.floats(1e3, 1e7)), "c_D_Ns_per_m": draw(st.floats(1, 1e4))}
+    for _ in range(draw(st.integers(0, 3))):
+        table = draw(st.sampled_from(sorted(doc)))
+        if not isinstance(doc[table], dict) or draw(st.integers(0, 9)) == 0:
+            doc[table] = draw(junk_value)  # a whole table replaced (or removed, below)
+            if draw(st.booleans()):
+                del doc[table]
+            continue
+        place = doc[table]
+        if table == "friction" and place and draw(st.booleans()):
+            place = place[draw(st.sampled_from(sorted(place)))]
+            if not isinstance(place, dict):
+                continue
+        key = draw(st.sampled_from(sorted(place) + ["extra"])) if place else "extra"
+        if draw(st.integers(0, 4)) == 0:
+            place.pop(key, None)
+        else:
+            place[key] = draw(junk_value)
+    return doc
+
+
+def _number_in(x, low: float, high: float, low_open: bool = False) -> bool:
+    return (isinstance(x, int | float) and not isinstance(x, bool) and abs(x) < 1e308 and math.isfinite(x)
+            and (x > low if low_open else x >= low) and x <= high)
+
+
+def params_valid(doc: dict) -> bool:
+    """The oracle: DATA.md's params.toml rules, written out again."""
+    mat, fric, drv = doc.get("material"), doc.get("friction"), doc.get("drive", {})
+    if not isinstance(mat, dict) or not isinstance(fric, dict) or not fric or not isinstance(drv, dict):
+        return False
+    if not all(_number_in(mat.get(k), 0, math.inf, True) for k in ("p1_N_per_mm", "p2_N_per_mm", "p3_Ns_per_mm")):
+        return False
+    if not all(_number_in(mat.get(k), 0, math.inf) for k in ("p4_per_mm", "p5_s_per_mm")):
+        return False
+    for t in fric.values():
+        if not isinstance(t, dict) or not _number_in(t.get("mu0"), 0, MAX_MU) or not all(
+                _number_in(t.get(k), -math.inf, math.inf) for k in ("G_s_per_m", "H_m_per_N")):
+            return False
+    return all(_number_in(drv[k], 0, math.inf, True) for k in ("k_D_N_per_m", "c_D_Ns_per_m") if k in drv)
+
+
+@SETTINGS
+@given(doc=params_docs())
+def test_params_files_load_the_values_written_or_name_table_and_key(workdir, doc):
+    from jaxchain.params import load_params
+
+    path = workdir / "params.toml"
+    path.write_text(nested_toml(doc), encoding="utf-8")
+    EXAMPLES["params"] += 1
+    try:
+        pset = load_params(path)
+    except DatasetError as err:
+        assert not params_valid(doc), f"refused a valid params.toml: {err}"
+        assert str(err).startswith(str(path)) and err.where is not None, str(err)
+        assert re.fullmatch(r"\[(material|drive|friction(\.[^\]]+)?)\]( [a-zA-Z0-9_]+)?", err.where), str(err)
+        EXAMPLES["params: DatasetError"] += 1
+        return
+    assert params_valid(doc), f"accepted an invalid params.toml: {doc}"
+    paper = pset.material.to_paper_units()
+    for k, v in doc["material"].items():
+        if k in paper:
+            assert float(paper[k]) == pytest.approx(v, rel=1e-12)
+    assert sorted(pset.friction) == sorted(doc["friction"])
+    for r, t in doc["friction"].items():
+        assert [float(getattr(pset.friction[r], k)) for k in ("mu0", "G_s_per_m", "H_m_per_N")] == \
+            [t["mu0"], t["G_s_per_m"], t["H_m_per_N"]]
+    drv = doc.get("drive", {})
+    assert float(pset.drive.k_D_N_per_m) == drv.get("k_D_N_per_m", 2.0e6)
+    EXAMPLES["params: loaded"] += 1
+
+
+SWEEP_RANGES = {
+    "speed_m_s": (0, 10, True), "load_kg": (0, math.inf, False), "teeth": (6, math.inf, False),
+    "mu0": (0, MAX_MU, False), "G_s_per_m": (-math.inf, math.inf, False), "H_m_per_N": (-math.inf, math.inf, False),
+    "p1_N_per_mm": (0, math.inf, True), "p2_N_per_mm": (0, math.inf, True), "p3_Ns_per_mm": (0, math.inf, True),
+    "p4_per_mm": (0, math.inf, False), "p5_s_per_mm": (0, math.inf, False), "stiffness_scale": (0, math.inf, True),
+    "k_D_N_per_m": (0, math.inf, True), "c_D_Ns_per_m": (0, math.inf, True),
+}
+"""The oracle's ranges of the variant columns (DATA.md, docs/cli.md)."""
+
+
+def _in_range(name: str) -> st.SearchStrategy:
+    low, high, _ = SWEEP_RANGES[name]
+    low = max(low, -1.0) + (0.01 if name in ("speed_m_s", "stiffness_scale") or low == 0 and name.startswith(
+        ("p1", "p2", "p3", "k_D", "c_D")) else 0.0)
+    return st.floats(low, min(high, low + 30.0 if name != "speed_m_s" else 0.3))
+
+
+@st.composite
+def sweep_docs(draw) -> dict:
+    """A sweep config: run keys, grid and list axes and random samples, mostly valid, some values out of range."""
+    number = st.one_of(st.floats(-1, 3), st.integers(-2, 20), junk_value)
+    run_values = {"speed_m_s": _in_range("speed_m_s"), "load_kg": st.floats(0, 100), "rail": st.sampled_from("AB"),
+                  "teeth": st.integers(6, 30), "duration_s": st.floats(0.1, 2), "run_in_s": st.floats(0, 0.05),
+                  "segment_links": st.sampled_from([30, 54, 90]), "float64": st.booleans(),
+                  "chunk_variants": st.integers(1, 8)}
+    doc: dict = {"run": {k: draw(_mostly(v, number)) for k, v in run_values.items() if draw(st.booleans())}}
+    coin = draw(_coins)
+    if coin.random() < 0.05:
+        doc["run"]["no_such_key"] = 1
+    columns = sorted(SWEEP_RANGES) + ["rail"]
+    for table in ("grid", "list"):
+        axes = {}
+        for name in draw(st.lists(st.sampled_from(columns + ["nonsense"] * (coin.random() < 0.05)),
+                                  max_size=2, unique=True)):
+            values = _mostly(st.sampled_from("AB"), st.sampled_from(["Q", 3])) if name == "rail" else _mostly(
+                _in_range(name) if name in SWEEP_RANGES else st.floats(0, 1), number)
+            ranged = st.fixed_dictionaries({"start": values, "stop": values,
+                                            "num": _mostly(st.integers(1, 4), st.one_of(st.integers(-1, 0), number))})
+            axes[name] = draw(_mostly(st.lists(values, min_size=1, max_size=3) if name == "rail" else
+                                      st.one_of(st.lists(values, min_size=1, max_size=3), ranged),
+                                      st.one_of(st.just([]), junk_value)))
+        if axes:
+            doc[table] = axes
+    if coin.random() < 0.25:
+        name = draw(st.sampled_from(sorted(SWEEP_RANGES)))
+        doc["random"] = {"seed": draw(_mostly(st.integers(0, 9), number)),
+                         "samples": draw(_mostly(st.integers(1, 4), number)),
+                         name: draw(_mostly(st.fixed_dictionaries({"low": _in_range(name), "high": _in_range(name)}),
+                                            junk_value))}
+    if coin.random() < 0.05:
+        doc[draw(st.sampled_from(["rig", "runs", "grid"]))] = draw(junk_value)
+    return doc
+
+
+@SETTINGS
+@given(doc=sweep_docs())
+def test_sweep_configs_plan_in_range_or_name_table_and_key(workdir, doc):
+    """Validate-only (nothing is simulated): the config and its plan on the built-in rig and parameters hold
+    values in range only, or a DatasetError starts with the file and names the table (and key)."""
+    from jaxchain.sweep import load_sweep_config, plan_sweep
+
+    path = workdir / "sweep.toml"
+    path.write_text(nested_toml(doc), encoding="utf-8")
+    EXAMPLES["sweep"] += 1
+    try:
+        cfg = load_sweep_config(path)
+        plan = plan_sweep(cfg)
+    except DatasetError as err:
+        assert str(err).startswith(str(path)), str(err)
+        assert err.where is None or re.match(r"\[(rig|run|grid|list|random|grid/list/random)\]", err.where), str(err)
+        assert err.where is not None or "unknown table" in str(err), str(err)
+        EXAMPLES["sweep: DatasetError"] += 1
+        return
+    run = cfg.run
+    for k in ("speed_m_s", "load_kg", "teeth"):
+        low, high, low_open = SWEEP_RANGES[k]
+        assert run[k] is None or _number_in(run[k], low, high, low_open), (k, run[k])
+    assert 0 <= run["run_in_s"] < run["duration_s"] <= 3600 and isinstance(run["float64"], bool)
+    assert isinstance(run["segment_links"], int) and plan.model.segments >= 6
+    assert isinstance(run["chunk_variants"], int) and run["chunk_variants"] >= 1
+    for name in cfg.variants.columns:
+        if name == "rail":
+            assert set(cfg.variants[name]) <= {"A", "B"}
+            continue
+        low, high, low_open = SWEEP_RANGES[name]
+        assert all(_number_in(float(x), low, high, low_open) for x in cfg.variants[name]), (name, cfg.variants[name])
+    assert len(cfg.variants) >= 1
+    EXAMPLES["sweep: planned"] += 1
 
 
 # ------------------------------------------------------------------ inputs that once failed the property
