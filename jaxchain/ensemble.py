@@ -96,7 +96,7 @@ def variant_params(pset: ParameterSet, base: dict, variants: pd.DataFrame) -> Mo
                 raise InputError(name, f"variant row {i}: {exc.detail}") from None
 
     rails = variants["rail"].astype(str).to_numpy() if "rail" in variants else np.full(B, base["rail"])
-    missing = sorted(set(rails) - set(pset.friction))
+    missing = sorted({str(r) for r in rails} - set(pset.friction))
     if missing:
         raise InputError("rail", f"rail(s) {missing} have no friction parameters; expected one of "
                                  f"{', '.join(sorted(pset.friction))}")
