@@ -14,6 +14,7 @@ from .drive import pitch_radius as pitch_radius
 from .drive import polygon_fluctuation as polygon_fluctuation
 from .drive import polygon_speed as polygon_speed
 from .errors import DatasetError as DatasetError
+from .errors import InputError as InputError
 from .errors import SimulationDiverged as SimulationDiverged
 from .errors import UnstableTimeStepError as UnstableTimeStepError
 from .linear import natural_frequencies as natural_frequencies
@@ -37,7 +38,7 @@ from .simulate import run_model as run_model
 from .simulate import simulate as simulate
 
 __all__ = [
-    "ChainModel", "Dataset", "DatasetError", "DriveParams", "FrictionParams", "ModelParams",
+    "ChainModel", "Dataset", "DatasetError", "DriveParams", "FrictionParams", "InputError", "ModelParams",
     "ParameterSet", "Rig", "Run", "RunConditions", "SimulationDiverged", "SimulationResult",
     "UnstableTimeStepError", "ZenerParams", "build_model", "load_dataset", "load_params", "load_rig",
     "meshing_frequency", "natural_frequencies", "pitch_radius", "polygon_fluctuation", "polygon_speed",

@@ -1,0 +1,218 @@
+"""Fault injection: seeded SIGKILLs of the resumable commands, through their command lines only.
+
+    python benchmarks/fault_injection.py [--kills 20] [--seed 1] [--commands sweep fit-hysteresis ...]
+                                         [--work DIR] [--json FILE]
+
+For each command, on a small case built from rig-example (or the built-in rig for the sweep):
+
+1. one uninterrupted ``jaxchain COMMAND ...`` into ``ref/``, timed;
+2. the same command into ``killed/``, killed with SIGKILL after a seeded random delay (a fraction of the
+   uninterrupted time, so kills land while starting, computing and writing), started again, and so on;
+   then once to the end;
+3. checks: every result file (the top-level files of the output folder) is bit-identical to ``ref/``'s; and
+   nothing saved was computed again: a progress file (anything in a subfolder or hidden) that was seen after a
+   kill is still there later with the same bytes and modification time, or, for a JSON state, with every
+   value it held (a resume state only grows) — until the command finishes and may remove its state.
+
+The commands run as ``python -m jaxchain.cli`` subprocesses with a shared persistent compilation cache
+(``JAX_COMPILATION_CACHE_DIR``), so that a restart costs the import, not the compilation again.  Prints one
+line per kill and a summary; exits 1 if a check fails.  ``tests/test_fault_injection.py`` (slow) runs a short
+version.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+EXAMPLE = next((d / "shared" / "data" / "rig-example" for d in Path(__file__).resolve().parents
+                if (d / "shared" / "data" / "rig-example").is_dir()), Path("shared/data/rig-example"))
+"""The dataset the small cases are cut from: shared/data/rig-example beside the checkout (or above it)."""
+COMMANDS = ("sweep", "fit-hysteresis", "fit-friction", "close-loop")
+SWEEP = """
+[run]
+duration_s = 1.5
+run_in_s = 0.5
+segment_links = 54
+chunk_variants = 2
+[grid]
+speed_m_s = { start = 0.06, stop = 0.3, num = 6 }
+teeth = [8, 16]
+"""
+
+
+def small_dataset(source: Path, root: Path, seconds: float = 6.0) -> Path:
+    """rig-example cut down: rail A's runs at 10 kg and 0.15 m/s and up, records cut to ``seconds``, two tensile
+    tests (the hysteresis.csv rows of r0.5_f200 and r5_f500)."""
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "runs").mkdir(exist_ok=True)
+    shutil.copy(source / "dataset.toml", root / "dataset.toml")
+    runs = pd.read_csv(source / "runs.csv")
+    runs = runs[(runs.rail == "A") & (runs.load_kg == 10) & (runs.speed_m_s >= 0.15) & (runs.teeth == 12)]
+    runs.to_csv(root / "runs.csv", index=False)
+    for run_id in runs.run_id:
+        rec = pd.read_csv(source / "runs" / f"{run_id}.csv")
+        rec[rec.time_s < seconds].to_csv(root / "runs" / f"{run_id}.csv", index=False, float_format="%.9g")
+    fric = pd.read_csv(source / "friction.csv")
+    fric[fric.rail == "A"].to_csv(root / "friction.csv", index=False)
+    hyst = pd.read_csv(source / "hysteresis.csv")
+    hyst[hyst.test_id.isin(["r0.5_f200", "r5_f500"])].to_csv(root / "hysteresis.csv", index=False,
+                                                             float_format="%.9g")
+    return root
+
+
+def case(command: str, work: Path) -> list[str]:
+    """The arguments (after ``jaxchain``, before ``--out``) of a small case of ``command``."""
+    if command == "sweep":
+        (work / "sweep.toml").write_text(SWEEP)
+        return ["sweep", str(work / "sweep.toml")]
+    ds = work / "dataset"
+    if not ds.exists():
+        small_dataset(EXAMPLE, ds)
+    if command == "fit-hysteresis":
+        return ["fit-hysteresis", str(ds), "--starts", "8", "--batch-starts", "2"]
+    if command == "fit-friction":
+        return ["fit-friction", str(ds), "--segment-links", "90", "--rails", "A", "--starts", "2",
+                "--iterations", "1", "--run-in", "2", "--fit-speed-from", "0.1"]
+    return ["close-loop", str(ds), "--segment-links", "90", "--run-in", "2", "--friction-iterations", "1",
+            "--effect-iterations", "1", "--max-effects", "1"]
+
+
+def _run(argv: list[str], out: Path, env: dict, delay: float | None) -> tuple[int, float]:
+    """``jaxchain ARGV --out OUT``; with ``delay``, SIGKILLed after that many seconds. Returns (status, seconds)."""
+    start = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", "jaxchain.cli", *argv, "--out", str(out)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        if delay is not None:
+            try:
+                proc.wait(delay)
+            except subprocess.TimeoutExpired:
+                os.kill(proc.pid, signal.SIGKILL)
+        _, err = proc.communicate(timeout=1800)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if proc.returncode not in (0, -signal.SIGKILL):
+        raise RuntimeError(f"jaxchain {' '.join(argv)} ended with {proc.returncode}:\n{err[-2000:]}")
+    return proc.returncode, time.monotonic() - start
+
+
+def _is_result(out: Path, f: Path) -> bool:
+    return f.parent == out and not f.name.startswith(".")
+
+
+def snapshot(out: Path) -> dict[Path, object]:
+    """Progress files → (mtime, sha256), or a JSON state's parsed content."""
+    snap: dict[Path, object] = {}
+    for f in sorted(p for p in out.rglob("*") if p.is_file()) if out.exists() else []:
+        if _is_result(out, f) or ".tmp" in f.name:
+            continue
+        if f.suffix == ".json":
+            try:
+                snap[f] = json.loads(f.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+        else:
+            snap[f] = (f.stat().st_mtime_ns, hashlib.sha256(f.read_bytes()).hexdigest())
+    return snap
+
+
+def kept(old, new) -> bool:
+    """Whether ``new`` still holds everything ``old`` held (dicts: every key's value kept; lists: a prefix)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return all(k in new and kept(v, new[k]) for k, v in old.items())
+    if isinstance(old, list) and isinstance(new, list):
+        return len(new) >= len(old) and all(kept(a, b) for a, b in zip(old, new))
+    return old == new
+
+
+def lost_or_recomputed(before: dict[Path, object], after: dict[Path, object]) -> list[str]:
+    return [f"{f}: {'lost' if f not in after else 'computed again'}" for f, v in before.items()
+            if f not in after or not kept(v, after[f])]
+
+
+def results(out: Path) -> dict[str, str]:
+    return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(out.iterdir())
+            if f.is_file() and _is_result(out, f)}
+
+
+def inject(command: str, work: Path, kills: int, rng: np.random.Generator, env: dict, log=print) -> dict:
+    """Run one command's case uninterrupted, then killed ``kills`` times and resumed; returns the record."""
+    argv = case(command, work)
+    ref, out = work / f"{command}-ref", work / f"{command}-killed"
+    for d in (ref, out):
+        shutil.rmtree(d, ignore_errors=True)
+    _, full_s = _run(argv, ref, env, None)
+    problems: list[str] = []
+    seen: dict[Path, object] = {}
+    killed = 0
+    for k in range(kills):
+        delay = float(rng.uniform(0.25, 1.0)) * full_s
+        status, _ = _run(argv, out, env, delay)
+        now = snapshot(out)
+        problems += lost_or_recomputed(seen, now)
+        seen = {**seen, **now}
+        killed += status == -signal.SIGKILL
+        log(f"  {command}: kill {k + 1}/{kills} after {delay:.1f} s of {full_s:.1f} s: "
+            f"{'killed' if status else 'had finished'}, {len(now)} progress file(s) saved")
+        if status == 0:  # finished before the kill: start over so that the next kill has work to interrupt
+            shutil.rmtree(out)
+            seen = {}
+    _run(argv, out, env, None)
+    same = results(out) == results(ref)
+    if not same:
+        problems.append(f"results differ: {sorted(set(results(out).items()) ^ set(results(ref).items()))}")
+    return {"command": command, "uninterrupted_s": round(full_s, 1), "kills": killed, "results": sorted(results(ref)),
+            "identical": same, "problems": problems}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--kills", type=int, default=20, help="SIGKILLs in all, shared among the commands")
+    ap.add_argument("--seed", type=int, default=20261215)
+    ap.add_argument("--commands", nargs="*", choices=COMMANDS, default=list(COMMANDS))
+    ap.add_argument("--work", type=Path, default=None, help="working folder (default: a temporary one, removed)")
+    ap.add_argument("--json", type=Path, default=None, help="write the records here")
+    args = ap.parse_args(argv)
+    work = args.work or Path(tempfile.mkdtemp(prefix="jaxchain-faults-"))
+    work.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg", JAX_COMPILATION_CACHE_DIR=str(work / "jax-cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    rng = np.random.default_rng(args.seed)
+    share = [args.kills // len(args.commands) + (i < args.kills % len(args.commands))
+             for i in range(len(args.commands))]
+    records = []
+    try:
+        for command, kills in zip(args.commands, share):
+            print(f"{command}: {kills} kills", flush=True)
+            records.append(inject(command, work, kills, rng, env, log=lambda s: print(s, flush=True)))
+    finally:
+        if args.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+    total = sum(r["kills"] for r in records)
+    ok = all(r["identical"] and not r["problems"] for r in records)
+    for r in records:
+        print(f"{r['command']}: {r['kills']} kills, results {'bit-identical' if r['identical'] else 'DIFFERENT'} "
+              f"({', '.join(r['results'])}), {len(r['problems'])} problem(s){': ' if r['problems'] else ''}"
+              f"{'; '.join(r['problems'][:3])}")
+    print(f"{total} SIGKILLs in all; {'every check passed' if ok else 'FAILED'}")
+    if args.json:
+        args.json.write_text(json.dumps({"seed": args.seed, "kills": total, "ok": ok, "records": records}, indent=2))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
