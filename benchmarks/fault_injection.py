@@ -9,7 +9,8 @@ For each command, on a small case built from rig-example (or the built-in rig fo
 2. the same command into ``killed/``, killed with SIGKILL after a seeded random delay (a fraction of the
    uninterrupted time, so kills land while starting, computing and writing), started again, and so on;
    then once to the end;
-3. checks: every result file (the top-level files of the output folder) is bit-identical to ``ref/``'s; and
+3. checks: every result file (the top-level files of the output folder) is bit-identical to ``ref/``'s (but
+   for the wall-clock times fit-friction and close-loop report, :data:`WALL_TIMES`); and
    nothing saved was computed again: a progress file (anything in a subfolder or hidden) that was seen after a
    kill is still there later with the same bytes and modification time, or, for a JSON state, with every
    value it held (a resume state only grows) — until the command finishes and may remove its state.
@@ -53,7 +54,7 @@ teeth = [8, 16]
 """
 
 
-def small_dataset(source: Path, root: Path, seconds: float = 6.0) -> Path:
+def small_dataset(source: Path, root: Path, seconds: float = 8.0) -> Path:
     """rig-example cut down: rail A's runs at 10 kg and 0.15 m/s and up, records cut to ``seconds``, two tensile
     tests (the hysteresis.csv rows of r0.5_f200 and r5_f500)."""
     root.mkdir(parents=True, exist_ok=True)
@@ -144,8 +145,24 @@ def lost_or_recomputed(before: dict[Path, object], after: dict[Path, object]) ->
             if f not in after or not kept(v, after[f])]
 
 
+WALL_TIMES = {"seconds", "timings_s"}
+"""JSON keys of the results that report wall-clock time (fit-friction, close-loop): the one thing that differs."""
+
+
+def _without_wall_times(f: Path) -> bytes:
+    raw = f.read_bytes()
+    if f.suffix == ".json":
+        doc = json.loads(raw)
+        if isinstance(doc, dict):
+            raw = json.dumps({k: v for k, v in doc.items() if k not in WALL_TIMES}, sort_keys=True).encode()
+    elif f.suffix == ".md":
+        raw = b"\n".join(line for line in raw.split(b"\n") if not line.startswith(b"Time per phase"))
+    return raw
+
+
 def results(out: Path) -> dict[str, str]:
-    return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(out.iterdir())
+    """SHA-256 of each result file (top level of the output folder), wall-clock times left out."""
+    return {f.name: hashlib.sha256(_without_wall_times(f)).hexdigest() for f in sorted(out.iterdir())
             if f.is_file() and _is_result(out, f)}
 
 
@@ -156,6 +173,7 @@ def inject(command: str, work: Path, kills: int, rng: np.random.Generator, env: 
     for d in (ref, out):
         shutil.rmtree(d, ignore_errors=True)
     _, full_s = _run(argv, ref, env, None)
+    log(f"  {command}: {full_s:.1f} s uninterrupted")
     problems: list[str] = []
     seen: dict[Path, object] = {}
     killed = 0
