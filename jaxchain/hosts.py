@@ -57,10 +57,10 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
 
 
 def _given(name: str, value: int | None) -> int | str:
-    value = value if value is not None else os.environ.get(ENV[name])
-    if value is None:
+    given = value if value is not None else os.environ.get(ENV[name])
+    if given is None:
         raise InputError(f"--{name.replace('_', '-')}", f"needed with --coordinator (or set ${ENV[name]})")
-    return value
+    return given
 
 
 def is_main() -> bool:
