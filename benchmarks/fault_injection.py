@@ -6,9 +6,9 @@
 For each command, on a small case built from rig-example (or the built-in rig for the sweep):
 
 1. one uninterrupted ``jaxchain COMMAND ...`` into ``ref/``, timed;
-2. the same command into ``killed/``, killed with SIGKILL after a seeded random delay (a fraction of the
-   uninterrupted time, so kills land while starting, computing and writing), started again, and so on;
-   then once to the end;
+2. the same command into ``killed/``, killed with SIGKILL at a seeded random point (while starting or in the
+   first unit of work, or a random delay after one or two more progress files were saved), started again,
+   and so on; then once to the end;
 3. checks: every result file (the top-level files of the output folder) is bit-identical to ``ref/``'s (but
    for the wall-clock times fit-friction and close-loop report, :data:`WALL_TIMES`); and
    nothing saved was computed again: a progress file (anything in a subfolder or hidden) that was seen after a
@@ -91,13 +91,19 @@ def case(command: str, work: Path) -> list[str]:
             "--effect-iterations", "1", "--max-effects", "1"]
 
 
-def _run(argv: list[str], out: Path, env: dict, delay: float | None) -> tuple[int, float]:
-    """``jaxchain ARGV --out OUT``; with ``delay``, SIGKILLed after that many seconds. Returns (status, seconds)."""
+def _run(argv: list[str], out: Path, env: dict, kill: tuple[int, float] | None = None) -> tuple[int, float]:
+    """``jaxchain ARGV --out OUT``; with ``kill = (files, delay)``, SIGKILLed ``delay`` seconds after ``files``
+    more progress files than it started with appeared (or than it had: a process that ends first is not killed).
+    Returns (status, seconds)."""
     start = time.monotonic()
+    have = len(snapshot(out))
     proc = subprocess.Popen([sys.executable, "-m", "jaxchain.cli", *argv, "--out", str(out)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        if delay is not None:
+        if kill is not None:
+            files, delay = kill
+            while proc.poll() is None and len(snapshot(out)) < have + files:
+                time.sleep(0.05)
             try:
                 proc.wait(delay)
             except subprocess.TimeoutExpired:
@@ -172,24 +178,27 @@ def inject(command: str, work: Path, kills: int, rng: np.random.Generator, env: 
     ref, out = work / f"{command}-ref", work / f"{command}-killed"
     for d in (ref, out):
         shutil.rmtree(d, ignore_errors=True)
-    _, full_s = _run(argv, ref, env, None)
+    _, full_s = _run(argv, ref, env)
     log(f"  {command}: {full_s:.1f} s uninterrupted")
     problems: list[str] = []
     seen: dict[Path, object] = {}
     killed = 0
     for k in range(kills):
-        delay = float(rng.uniform(0.25, 1.0)) * full_s
-        status, _ = _run(argv, out, env, delay)
+        # a seeded point: while starting or in the first unit (no new file yet), or after one or two more
+        # units were saved, a random part of the way into the next
+        files = int(rng.integers(0, 3))
+        delay = float(rng.uniform(0.1, 0.9)) * full_s if files == 0 else float(rng.uniform(0.0, 0.25)) * full_s
+        status, _ = _run(argv, out, env, (files, delay))
         now = snapshot(out)
         problems += lost_or_recomputed(seen, now)
         seen = {**seen, **now}
         killed += status == -signal.SIGKILL
-        log(f"  {command}: kill {k + 1}/{kills} after {delay:.1f} s of {full_s:.1f} s: "
+        log(f"  {command}: kill {k + 1}/{kills}, {delay:.1f} s after {files} more progress file(s): "
             f"{'killed' if status else 'had finished'}, {len(now)} progress file(s) saved")
         if status == 0:  # finished before the kill: start over so that the next kill has work to interrupt
             shutil.rmtree(out)
             seen = {}
-    _run(argv, out, env, None)
+    _run(argv, out, env)
     same = results(out) == results(ref)
     if not same:
         problems.append(f"results differ: {sorted(set(results(out).items()) ^ set(results(ref).items()))}")
