@@ -13,7 +13,8 @@ For each command, on a small case built from rig-example (or the built-in rig fo
    for the wall-clock times fit-friction and close-loop report, :data:`WALL_TIMES`); and
    nothing saved was computed again: a progress file (anything in a subfolder or hidden) that was seen after a
    kill is still there later with the same bytes and modification time, or, for a JSON state, with every
-   value it held (a resume state only grows) — until the command finishes and may remove its state.
+   value it held (a resume state only grows) — until the command has written its results and may remove
+   its state.
 
 The commands run as ``python -m jaxchain.cli`` subprocesses with a shared persistent compilation cache
 (``JAX_COMPILATION_CACHE_DIR``), so that a restart costs the import, not the compilation again.  Prints one
@@ -44,12 +45,12 @@ EXAMPLE = next((d / "shared" / "data" / "rig-example" for d in Path(__file__).re
 COMMANDS = ("sweep", "fit-hysteresis", "fit-friction", "close-loop")
 SWEEP = """
 [run]
-duration_s = 1.5
-run_in_s = 0.5
-segment_links = 54
-chunk_variants = 2
+duration_s = 4.0
+run_in_s = 1.0
+segment_links = 20
+chunk_variants = 4
 [grid]
-speed_m_s = { start = 0.06, stop = 0.3, num = 6 }
+speed_m_s = { start = 0.06, stop = 0.3, num = 12 }
 teeth = [8, 16]
 """
 
@@ -127,13 +128,11 @@ def snapshot(out: Path) -> dict[Path, object]:
     for f in sorted(p for p in out.rglob("*") if p.is_file()) if out.exists() else []:
         if _is_result(out, f) or ".tmp" in f.name:
             continue
-        if f.suffix == ".json":
-            try:
-                snap[f] = json.loads(f.read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                continue
-        else:
-            snap[f] = (f.stat().st_mtime_ns, hashlib.sha256(f.read_bytes()).hexdigest())
+        try:  # a command may remove its state while this looks
+            snap[f] = (json.loads(f.read_text(encoding="utf-8")) if f.suffix == ".json" else
+                       (f.stat().st_mtime_ns, hashlib.sha256(f.read_bytes()).hexdigest()))
+        except (OSError, ValueError):
+            continue
     return snap
 
 
@@ -179,11 +178,14 @@ def inject(command: str, work: Path, kills: int, rng: np.random.Generator, env: 
     for d in (ref, out):
         shutil.rmtree(d, ignore_errors=True)
     _, full_s = _run(argv, ref, env)
+    reference = results(ref)
     log(f"  {command}: {full_s:.1f} s uninterrupted")
     problems: list[str] = []
     seen: dict[Path, object] = {}
     killed = 0
-    for k in range(kills):
+    for k in range(3 * kills):  # until ``kills`` processes were really killed (some end before their kill)
+        if killed == kills:
+            break
         # a seeded point: while starting or in the first unit (no new file yet), or after one or two more
         # units were saved, a random part of the way into the next
         files = int(rng.integers(0, 3))
@@ -193,16 +195,18 @@ def inject(command: str, work: Path, kills: int, rng: np.random.Generator, env: 
         problems += lost_or_recomputed(seen, now)
         seen = {**seen, **now}
         killed += status == -signal.SIGKILL
-        log(f"  {command}: kill {k + 1}/{kills}, {delay:.1f} s after {files} more progress file(s): "
+        log(f"  {command}: try {k + 1}, {delay:.1f} s after {files} more progress file(s): "
             f"{'killed' if status else 'had finished'}, {len(now)} progress file(s) saved")
         if status == 0:  # finished before the kill: start over so that the next kill has work to interrupt
             shutil.rmtree(out)
             seen = {}
+        elif results(out) == reference:  # killed after the results were written: its state may be gone
+            seen = {}
     _run(argv, out, env)
-    same = results(out) == results(ref)
+    same = results(out) == reference
     if not same:
-        problems.append(f"results differ: {sorted(set(results(out).items()) ^ set(results(ref).items()))}")
-    return {"command": command, "uninterrupted_s": round(full_s, 1), "kills": killed, "results": sorted(results(ref)),
+        problems.append(f"results differ: {sorted(set(results(out).items()) ^ set(reference.items()))}")
+    return {"command": command, "uninterrupted_s": round(full_s, 1), "kills": killed, "results": sorted(reference),
             "identical": same, "problems": problems}
 
 
