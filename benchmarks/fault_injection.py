@@ -168,7 +168,7 @@ def _without_wall_times(f: Path) -> bytes:
 def results(out: Path) -> dict[str, str]:
     """SHA-256 of each result file (top level of the output folder), wall-clock times left out."""
     return {f.name: hashlib.sha256(_without_wall_times(f)).hexdigest() for f in sorted(out.iterdir())
-            if f.is_file() and _is_result(out, f)}
+            if f.is_file() and _is_result(out, f)} if out.exists() else {}
 
 
 def inject(command: str, work: Path, kills: int, rng: np.random.Generator, env: dict, log=print) -> dict:
