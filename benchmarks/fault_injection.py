@@ -146,8 +146,23 @@ def kept(old, new) -> bool:
 
 
 def lost_or_recomputed(before: dict[Path, object], after: dict[Path, object]) -> list[str]:
-    return [f"{f}: {'lost' if f not in after else 'computed again'}" for f, v in before.items()
-            if f not in after or not kept(v, after[f])]
+    out = []
+    for f, v in before.items():
+        if f not in after:
+            out.append(f"{f}: lost")
+        elif not kept(v, after[f]):
+            detail = "" if not isinstance(v, dict) else f" ({_first_change(v, after[f])})"
+            out.append(f"{f}: computed again{detail}")
+    return out
+
+
+def _first_change(old, new, where: str = "") -> str:
+    """Where a JSON state first differs from what it held."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k, v in old.items():
+            if k not in new or not kept(v, new[k]):
+                return _first_change(v, new.get(k), f"{where}.{k}") if k in new else f"{where}.{k} removed"
+    return f"{where}: {json.dumps(old)[:60]} → {json.dumps(new)[:60]}"
 
 
 WALL_TIMES = {"seconds", "timings_s"}
@@ -192,16 +207,16 @@ def inject(command: str, work: Path, kills: int, rng: np.random.Generator, env: 
         delay = float(rng.uniform(0.1, 0.9)) * full_s if files == 0 else float(rng.uniform(0.0, 0.25)) * full_s
         status, _ = _run(argv, out, env, (files, delay))
         now = snapshot(out)
-        problems += lost_or_recomputed(seen, now)
-        seen = {**seen, **now}
+        if status == 0 or results(out) == reference:  # the results were written: its state may be gone
+            seen = {}
+        else:
+            problems += lost_or_recomputed(seen, now)
+            seen = {**seen, **now}
         killed += status == -signal.SIGKILL
         log(f"  {command}: try {k + 1}, {delay:.1f} s after {files} more progress file(s): "
             f"{'killed' if status else 'had finished'}, {len(now)} progress file(s) saved")
         if status == 0:  # finished before the kill: start over so that the next kill has work to interrupt
             shutil.rmtree(out)
-            seen = {}
-        elif results(out) == reference:  # killed after the results were written: its state may be gone
-            seen = {}
     _run(argv, out, env)
     same = results(out) == reference
     if not same:
