@@ -40,7 +40,7 @@ from jaxchain import build_model, io, load_params, load_rig  # noqa: E402
 from jaxchain.ensemble import run_ensemble, variant_params  # noqa: E402
 from jaxchain.params import ZenerParams  # noqa: E402
 from jaxchain.rig import DEFAULT_RIG_PATH  # noqa: E402
-from jaxchain.sweep import run_sweep  # noqa: E402
+from jaxchain.sweep import chunk_done, run_sweep  # noqa: E402
 
 KILL_SEED = 20261213
 CYCLES: dict[str, int] = {}
@@ -140,11 +140,7 @@ def test_sweep_killed_at_random_points_resumes_to_the_uninterrupted_result(forks
     out = tmp_path / "killed"
 
     def finished() -> list[Path]:
-        try:
-            done = json.loads((out / "manifest.json").read_text())["done"]
-        except (OSError, ValueError, KeyError):
-            return []
-        return [out / "chunks" / f"chunk_{i:05d}.parquet" for i in done]
+        return [out / "chunks" / f"chunk_{i:05d}.parquet" for i in range(5) if chunk_done(out, i)]
 
     rng = np.random.default_rng(KILL_SEED)
     killed = run_with_kills(forkserver, ["sweep", str(cfg), "--out", str(out)], finished, units=5, kills=3, rng=rng,
@@ -285,15 +281,18 @@ def test_a_crash_inside_a_checkpoint_write_leaves_no_batch_file(tmp_path, monkey
 
 
 def test_diverging_variants_in_a_large_ensemble_are_flagged_one_by_one():
+    """4096 variants, 48 of them diverging: those are flagged, and every other variant's metrics and spectrum equal
+    bit for bit (so also to the 1e-5 asked) those of a run of the healthy variants alone, at other batch positions
+    and in a batch of another size: a diverging variant leaks nothing into the others."""
     rig, pset = load_rig(), load_params()
     model = build_model(rig, 54)  # 10 segments: a tiny model, many variants
     rng = np.random.default_rng(3)
-    n = 512
+    n = 4096
     rows = pd.DataFrame({"speed_m_s": rng.uniform(0.05, 0.3, n), "c_D_Ns_per_m": np.full(n, 400.0),
                          "stiffness_scale": np.ones(n)})
-    bad = np.sort(rng.choice(n, 24, replace=False))
-    rows.loc[bad[:12], "c_D_Ns_per_m"] = -5000.0  # negative damping of the drive coupling
-    rows.loc[bad[12:], "stiffness_scale"] = -1.0  # negative chain stiffness
+    bad = np.sort(rng.choice(n, 48, replace=False))
+    rows.loc[bad[:24], "c_D_Ns_per_m"] = -5000.0  # negative damping of the drive coupling
+    rows.loc[bad[24:], "stiffness_scale"] = -1.0  # negative chain stiffness
     base = {"speed_m_s": 0.15, "load_kg": 20.0, "rail": "A", "teeth": 12}
     res = run_ensemble(model, variant_params(pset, base, rows), 0.6, run_in_s=0.2, progress=False)
     m = res.metrics
@@ -306,9 +305,10 @@ def test_diverging_variants_in_a_large_ensemble_are_flagged_one_by_one():
     assert m.loc[good, values].notna().all().all() and (m.diverged_reason[good] == "").all()
     alone = run_ensemble(model, variant_params(pset, base, rows.iloc[good]), 0.6, run_in_s=0.2, progress=False,
                          dt_s=res.dt_s)
+    assert not alone.metrics.diverged.any()
     # bit for bit (float32): a variant's lanes take the same instructions wherever it sits in the batch
-    np.testing.assert_array_equal(m.accel_rms_m_s2[good], alone.metrics.accel_rms_m_s2)
-    np.testing.assert_array_equal(m.mean_drive_force_N[good], alone.metrics.mean_drive_force_N)
+    pd.testing.assert_frame_equal(m.loc[good, values].reset_index(drop=True), alone.metrics[values], check_exact=True)
+    np.testing.assert_array_equal(res.psd[good], alone.psd)
 
 
 def test_report_kill_and_resume_cycles():
