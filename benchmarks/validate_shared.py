@@ -75,8 +75,10 @@ def validate(data: Path, out: Path, only: tuple[str, ...]) -> pd.DataFrame:
             steps = {
                 "fit-hysteresis": (hyst, ["fit-hysteresis", str(ds_dir), "--out", str(o / "hysteresis")]),
                 "fit-friction": (o / "friction" / "friction_fit.json",
-                                 ["fit-friction", str(ds_dir), "--out", str(o / "friction"), "--hysteresis-fit", str(hyst)]),
-                "close-loop": (o / "close_loop" / "report.json", ["close-loop", str(ds_dir), "--out", str(o / "close_loop")]),
+                                 ["fit-friction", str(ds_dir), "--out", str(o / "friction"),
+                                  "--hysteresis-fit", str(hyst)]),
+                "close-loop": (o / "close_loop" / "report.json",
+                               ["close-loop", str(ds_dir), "--out", str(o / "close_loop")]),
             }
             for command in COMMANDS:
                 result, args = steps[command]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -248,7 +249,7 @@ def simulate(rig: Rig | str | None = None, params: ParameterSet | str | None = N
         :class:`SimulationResult`; its ``record`` has the columns of a measured record
         (time_s, accel_m_s2) plus speed_m_s, drive_force_N, inlet_force_N.
     """
-    dataset_dir = rig if isinstance(rig, str | bytes) or hasattr(rig, "__fspath__") else None
+    dataset_dir = None if rig is None or isinstance(rig, Rig) else Path(rig)
     rig_obj = rig if isinstance(rig, Rig) else load_rig(rig)
     pset = params if isinstance(params, ParameterSet) else load_params(params)
     if isinstance(run, str):
