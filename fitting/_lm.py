@@ -180,7 +180,7 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
     All starts are evaluated once (one batched call), the ``descents`` with the
     lowest cost descend together (each call evaluates all of them).  After the
     starts and after every iteration the progress is assigned to
-    ``state[key]`` (JSON: θ, λ, costs, iteration), so a
+    ``state[key]`` (JSON: the start costs and θ, λ, costs of every iteration), so a
     :class:`jaxchain.resume.ResumeState` saves it at once and a rerun with the
     same state continues where the last one stopped, with the same result.
 
@@ -196,15 +196,20 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
         progress: show a progress bar.
         label: the bar's label.
     """
+    # The state holds the whole descent, one entry per iteration (entry 0: the chosen starts), so it only
+    # grows: a resumed run provably redoes no saved iteration and continues from the last entry.
     saved = None if state is None else state.get(key)
     if saved is None:
         costs0 = np.sum(residuals(np.asarray(starts, float)) ** 2, axis=1)
         best = np.argsort(costs0)[:max(1, descents)]
-        saved = {"theta": np.asarray(starts, float)[best].tolist(), "lam": [rule.initial] * len(best),
-                 "cost": costs0[best].tolist(), "iteration": 0, "start_costs": costs0.tolist(), "stopped": False}
+        saved = {"start_costs": costs0.tolist(),
+                 "iterations": [{"theta": np.asarray(starts, float)[best].tolist(), "lam": [rule.initial] * len(best),
+                                 "cost": costs0[best].tolist(), "stopped": False}]}
         _save(state, key, saved)
-    theta, lam, cost = (np.asarray(saved[k], float) for k in ("theta", "lam", "cost"))
-    iteration, stopped = int(saved["iteration"]), bool(saved.get("stopped", False))
+    history = list(saved["iterations"])
+    last = history[-1]
+    theta, lam, cost = (np.asarray(last[k], float) for k in ("theta", "lam", "cost"))
+    iteration, stopped = len(history) - 1, bool(last["stopped"])
     bar = tqdm(total=iterations, initial=iteration, desc=label, disable=not progress, leave=False)
     jac = None
     while iteration < iterations and not stopped:
@@ -219,8 +224,8 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
         lam = np.clip(np.where(ok, lam * rule.accept, lam * rule.reject), rule.lam_min, rule.lam_max)
         iteration += 1
         stopped = bool(np.all(np.linalg.norm(steps, axis=1) < rule.step_tol))
-        _save(state, key, {"theta": theta.tolist(), "lam": lam.tolist(), "cost": cost.tolist(),
-                           "iteration": iteration, "start_costs": saved["start_costs"], "stopped": stopped})
+        history.append({"theta": theta.tolist(), "lam": lam.tolist(), "cost": cost.tolist(), "stopped": stopped})
+        _save(state, key, {"start_costs": saved["start_costs"], "iterations": history})
         bar.update(1)
     bar.close()
     pick = int(np.argmin(cost))

@@ -150,7 +150,7 @@ def test_interrupted_close_loop_resumes_to_the_same_report(tmp_path_factory, tmp
     with pytest.raises(KeyboardInterrupt):
         _close_loop(ds, tmp_path)
     saved = json.loads((tmp_path / ".close_loop_state.json").read_text())["data"]
-    assert saved[calls[-1]]["iteration"] == 1  # the candidate fit's progress is in the close loop's state
+    assert len(saved[calls[-1]]["iterations"]) == 2  # the starts and one iteration, in the close loop's state
     monkeypatch.setattr(lm, "_save", save)
     resumed = _close_loop(ds, tmp_path)
     assert [e["name"] for e in resumed["effects"]] == [e["name"] for e in whole["effects"]]
