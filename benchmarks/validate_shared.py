@@ -125,8 +125,20 @@ def validate(data: Path, out: Path, only: tuple[str, ...]) -> pd.DataFrame:
     table = pd.DataFrame(rows)
     table.to_csv(out / "validation.csv", index=False)
     (out / "validation.md").write_text("# Truth against fit on the shared independent datasets\n\n"
-                                       + table.to_markdown(index=False, floatfmt=".4g") + "\n")
+                                       + markdown_table(table) + "\n")
     return table
+
+
+def markdown_table(table: pd.DataFrame) -> str:
+    """A Markdown table, numbers to 4 significant digits, blanks for missing values."""
+    def cell(v) -> str:
+        if v is None or (isinstance(v, float) and v != v):
+            return ""
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines)
 
 
 def main() -> int:
