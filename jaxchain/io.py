@@ -61,13 +61,3 @@ def write_parquet_atomic(df, path: Path) -> None:
     """Write a DataFrame as parquet atomically (no index)."""
     _atomic(path, lambda tmp: df.to_parquet(tmp, index=False))
 
-
-def save_npz_atomic(path: Path, **arrays) -> None:
-    """Save arrays as an .npz atomically (``np.savez`` to a file object, so the name stays as given)."""
-    import numpy as np
-
-    def write(tmp):
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-
-    _atomic(path, write)

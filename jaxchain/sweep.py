@@ -65,7 +65,7 @@ from tqdm.auto import tqdm
 from . import checks, hosts
 from .ensemble import VARIANT_COLUMNS, run_ensemble, variant_params
 from .errors import DatasetError, InputError
-from .io import save_npz_atomic, write_parquet_atomic
+from .io import write_npz_atomic, write_parquet_atomic
 from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel
 from .params import ModelParams, ParameterSet, load_params
 from .resume import Fingerprint, ResumeState
@@ -317,14 +317,14 @@ def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bo
         metrics = pd.concat([pd.DataFrame({"variant": np.arange(i * size, i * size + len(rows))}), rows, res.metrics],
                             axis=1)
         parquet, npz = _chunk_files(out, i)
-        save_npz_atomic(npz, frequency_Hz=res.frequency_Hz, psd=res.psd, variant=metrics["variant"].to_numpy())
+        write_npz_atomic(npz, frequency_Hz=res.frequency_Hz, psd=res.psd, variant=metrics["variant"].to_numpy())
         write_parquet_atomic(metrics, parquet)
     hosts.barrier("sweep: every chunk written")
     metrics = pd.concat([pd.read_parquet(_chunk_files(out, i)[0]) for i in range(chunks)], ignore_index=True)
     if hosts.is_main():
         write_parquet_atomic(metrics, out / "metrics.parquet")
         spectra = [np.load(_chunk_files(out, i)[1]) for i in range(chunks)]
-        save_npz_atomic(out / "spectra.npz", frequency_Hz=spectra[0]["frequency_Hz"],
+        write_npz_atomic(out / "spectra.npz", frequency_Hz=spectra[0]["frequency_Hz"],
                         psd=np.concatenate([s["psd"] for s in spectra]),
                         variant=np.concatenate([s["variant"] for s in spectra]))
     hosts.barrier("sweep: merged")

@@ -43,7 +43,7 @@ _PROCESS = textwrap.dedent("""
 
     config, out, log, coordinator, process_id, speeds = sys.argv[1:]
     written = []
-    for module, name in ((jaxchain.sweep, "write_parquet_atomic"), (jaxchain.sweep, "save_npz_atomic"),
+    for module, name in ((jaxchain.sweep, "write_parquet_atomic"), (jaxchain.sweep, "write_npz_atomic"),
                          (jaxchain.resume, "write_json_atomic")):  # record who writes what
         def spy(*args, _original=getattr(module, name), **kw):
             path = next(a for a in args if isinstance(a, Path))
