@@ -28,15 +28,16 @@ here computes exactly (bit for bit) what it computed before effects existed.
   E < 0 in compression), so Δq⁺ is taken as E⁺.
 
 **Decision: the force-dependent coefficients k1 = p1 + p4·F⁺ and
-d2 = p3 + p5·F⁺ use the Zener part's own force F_z, not the element force
-F_z + F_arm** (as the conveyor stepper does, :func:`jaxchain.stepper.chain_step`):
-the Zener solid is the material p1–p5 describe, and the second arm is a
-parallel element with constant coefficients.  The combined state (F_z, F_arm)
-is advanced by the same step doubling as :func:`force_step` (one full and two
-half steps, 2·half − full), which keeps the update second-order accurate
-(the stiffening coefficient, frozen at the step start like F⁺, is corrected
-as the force-dependent ones are); the arm's own update is exact for a linear
-strain, so its extrapolation returns it unchanged up to rounding.
+d2 = p3 + p5·F⁺ use the element's total force F = F_z + F_arm** (MODEL.md 2:
+"F⁺ … is the element's own current tensile force (the force the element
+transmits: where a model extension adds an arm in parallel, F is the
+element's total force)"; the independent generator of rig-example says the
+same).  The step is :func:`jaxchain.material.element_step`, the one the chain
+stepper uses too.  The combined state (F_z, F_arm) is advanced by the same
+step doubling as :func:`force_step` (one full and two half steps,
+2·half − full), which keeps the update second-order accurate (the stiffening
+coefficient, frozen at the step start like F⁺, is corrected as the
+force-dependent ones are).
 
 The virtual testing machine drives the same model at a constant crosshead
 rate, reverses at f_max and f_min for a number of cycles, and records the
@@ -61,7 +62,7 @@ from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
 from jaxchain.effects import EFFECT_FIELDS, REGISTRY, check_effects, effects_where
-from jaxchain.material import elastic_strain, zener_step
+from jaxchain.material import elastic_strain, element_step, zener_step
 from jaxchain.params import EffectParams, ZenerParams
 
 from .hysteresis_data import HysteresisTest
@@ -137,15 +138,21 @@ def _arms(effects: frozenset[str]) -> tuple[Callable, ...]:
 
 def _element_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects: frozenset[str],
                   fx: EffectParams):
-    """One frozen-coefficient step of the element state (F_z, F_arm…), through the registry's tensile terms."""
+    """One frozen-coefficient step of the element state (F_z, F_arm…): :func:`jaxchain.material.element_step`
+    with the registry's tensile terms (F⁺ of the coefficients is the total force)."""
     f_z, *arms = state
     k1_extra = 0.0
     for e in effects_where(effects, "material"):
         if e.tensile is not None and e.tensile.k1_extra is not None:
             k1_extra = k1_extra + e.tensile.k1_extra(strain_old, fx)
-    f_z = zener_step(f_z, strain_old, strain_new, dt_s, mat, k1_extra=k1_extra)
-    arms = [step(f, strain_old, strain_new, dt_s, fx) for step, f in zip(_arms(effects), arms)]
+    steps = tuple(functools.partial(_arm_step, step, fx) for step in _arms(effects))
+    f_z, arms = element_step(f_z, tuple(arms), strain_old, strain_new, dt_s, mat, steps, k1_extra=k1_extra)
     return (f_z, *arms)
+
+
+def _arm_step(step: Callable, fx: EffectParams, force, strain_old, strain_new, dt_s):
+    """A registry arm step with the effect parameters bound (the form :func:`jaxchain.material.element_step` takes)."""
+    return step(force, strain_old, strain_new, dt_s, fx)
 
 
 def element_state_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, effects: frozenset[str],
@@ -153,8 +160,8 @@ def element_state_step(state, strain_old, strain_new, dt_s, mat: ZenerParams, ef
     """:func:`force_step` for an element with material effects: state (F_z, F_arm) after one interval.
 
     The same step doubling, ``2·(two half steps) − (one full step)``, applied to
-    the combined state; the force-dependent coefficients use F_z (module
-    docstring), the element force is F_z + F_arm.
+    the combined state; the element force is F_z + F_arm, and the
+    force-dependent coefficients use it (module docstring).
 
     Args:
         state: (F_z, F_arm…) at the start, N, each shape (...): the Zener solid's force

@@ -2,8 +2,11 @@
 
 Each chain element is a spring k1 in parallel with a Maxwell arm (spring k2 in
 series with damper d2); k1 = p1 + p4·F⁺ and d2 = p3 + p5·F⁺ depend on the
-element's own tensile force.  Compression is met by a tangent stiffness that
-drops to ``COMPRESSION_TANGENT`` of the tensile one (the chain buckles or
+element's own tensile force: the total force the element transmits, which
+includes the force of an arm a model extension adds in parallel (``maxwell2``;
+:func:`element_step`, the one update the chain and the tensile model share).
+Compression is met by a tangent stiffness that drops to ``COMPRESSION_TANGENT``
+of the tensile one (the chain buckles or
 sags), written through the elastic strain measure E(Δq) = ∫₀^Δq s so that the
 elastic force stays monotone.
 
@@ -84,7 +87,8 @@ def _phi_functions(x):
     return jnp.where(small, s1, phi1_exact), jnp.where(small, s2, (1.0 - phi1_exact) / xs)
 
 
-def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps: bool = False, k1_extra=0.0):
+def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps: bool = False, k1_extra=0.0,
+               coefficient_force=None):
     """Advance the element force over one step of length ``dt``.
 
     Exact solution of Ḟ = (k2/d2)(k1·E − F) + (k1 + k2)·Ė with the
@@ -103,11 +107,13 @@ def zener_step(force, strain_old, strain_new, dt, mat: ZenerParams, small_steps:
             exact branch, which costs an expm1 per element.
         k1_extra: added to k1 (N/m, broadcastable): the ``stiffening`` effect's
             p6·Δq⁺ (:func:`stiffening_k1`).
+        coefficient_force: the force F⁺ of k1 and d2 is taken of, N, shape (...);
+            default ``force`` (an element without parallel arms; :func:`element_step`).
 
     Returns:
         F at the end of the step, N, shape (...).
     """
-    k1, k2, d2 = zener_coefficients(force, mat, k1_extra)
+    k1, k2, d2 = zener_coefficients(force if coefficient_force is None else coefficient_force, mat, k1_extra)
     x = k2 / d2 * dt
     phi1, phi2 = _phi_series(x) if small_steps else _phi_functions(x)
     decay = 1.0 - x * phi1  # = e^{-x}
@@ -141,3 +147,28 @@ def maxwell_arm_step(arm_force, strain_old, strain_new, dt, k_N_per_m, d_Ns_per_
     x = k_N_per_m / d_Ns_per_m * dt
     phi1 = _phi_series(x)[0] if small_steps else _phi_functions(x)[0]
     return arm_force * (1.0 - x * phi1) + k_N_per_m * (strain_new - strain_old) * phi1
+
+
+def element_step(zener_force, arm_forces, strain_old, strain_new, dt, mat: ZenerParams, arm_steps=(),
+                 small_steps: bool = False, k1_extra=0.0):
+    """Advance an element with arms in parallel to its Zener solid (``maxwell2``) over one step.
+
+    The one element update of the chain stepper and the tensile model.  The
+    element force is F = F_z + ΣF_arm, and F⁺ in k1 = p1 + p4·F⁺ and
+    d2 = p3 + p5·F⁺ is that total force (MODEL.md 2: the force the element
+    transmits), frozen at the step start as in :func:`zener_step`.  Without
+    arms this is :func:`zener_step` exactly.
+
+    Args:
+        zener_force: F_z at the start, N, shape (...).
+        arm_forces: the force of each parallel arm at the start, N, a tuple of shape (...) arrays.
+        strain_old, strain_new, dt, mat, small_steps, k1_extra: as in :func:`zener_step`.
+        arm_steps: one function per arm, (arm force, strain_old, strain_new, dt) → arm force
+            (e.g. :func:`maxwell_arm_step` with its k and d bound).
+
+    Returns:
+        (F_z, arm forces) at the end of the step, N.
+    """
+    total = sum(arm_forces, zener_force) if arm_forces else None
+    f_z = zener_step(zener_force, strain_old, strain_new, dt, mat, small_steps, k1_extra, coefficient_force=total)
+    return f_z, tuple(step(f, strain_old, strain_new, dt) for step, f in zip(arm_steps, arm_forces))

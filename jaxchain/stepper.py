@@ -22,6 +22,7 @@ mean travel), so float32 resolves the link stretch.  State arrays have shape
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -39,7 +40,7 @@ from .friction import (
     regularised_friction,
 )
 from .layout import section_properties
-from .material import SERIES_LIMIT, elastic_strain, maxwell_arm_step, stiffening_k1, zener_step
+from .material import SERIES_LIMIT, elastic_strain, element_step, maxwell_arm_step, stiffening_k1, zener_step
 from .model import ChainModel
 from .params import ModelParams, ZenerParams
 from .sensor import filter_step, logger_filter
@@ -238,11 +239,11 @@ def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelP
     mat = c.material
     fx = p.effects
     k1_extra = stiffening_k1(dq, fx.stiffening_p6_N_per_m2) if "stiffening" in cfg.effects else 0.0
-    if "maxwell2" in cfg.effects:  # the element force is the Zener solid's plus the second arm's
-        arm2 = maxwell_arm_step(state.arm2, state.strain, strain_new, h, fx.maxwell2_k_N_per_m,
-                                fx.maxwell2_d_Ns_per_m)
-        force_new = zener_step(state.force - state.arm2, state.strain, strain_new, h, mat, cfg.small_relaxation,
-                               k1_extra) + arm2
+    if "maxwell2" in cfg.effects:  # the element force is the Zener solid's plus the second arm's (F⁺ of both)
+        arm = functools.partial(maxwell_arm_step, k_N_per_m=fx.maxwell2_k_N_per_m, d_Ns_per_m=fx.maxwell2_d_Ns_per_m)
+        f_zener, (arm2,) = element_step(state.force - state.arm2, (state.arm2,), state.strain, strain_new, h, mat,
+                                        (arm,), cfg.small_relaxation, k1_extra)
+        force_new = f_zener + arm2
     else:
         arm2 = state.arm2
         force_new = zener_step(state.force, state.strain, strain_new, h, mat, cfg.small_relaxation, k1_extra)

@@ -53,7 +53,9 @@ def toy_effects():
 
 
 def test_a_registered_material_effect_runs_through_the_tensile_model(toy_effects):
-    mat = ZenerParams.from_paper_units(1200.0, 2500.0, 1000.0, 3.0, 1.5)
+    # p4 = p5 = 0: the parallel spring's force enters F⁺ of k1, d2 (the element's total force), so the
+    # closed form below holds where the coefficients do not depend on the force
+    mat = ZenerParams.from_paper_units(1200.0, 2500.0, 1000.0, 0.0, 0.0)
     with jax.enable_x64(True):
         t = jnp.linspace(0.0, 2.0, 401)
         strain = element_strain(0.3e-3 * jnp.abs(jnp.sin(2.0 * t)), 3)

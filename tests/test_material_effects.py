@@ -95,6 +95,49 @@ def test_second_arm_matches_the_closed_form_of_a_ramp():
     np.testing.assert_allclose(force, expected, rtol=1e-10, atol=1e-9)
 
 
+def _rk4_second_arm(mat: ZenerParams, k3, d3, time, disp, links, total_force: bool, substeps=50):
+    """Independent integration of MODEL.md 2 with a second arm, in tension (E = Δq, s = 1), numpy RK4:
+    dF_z/dt = (k2/d2)(k1·q − F_z) + (k1 + k2)·q̇, dF3/dt = k3·q̇ − (k3/d3)·F3, with k1, d2 of F⁺, F⁺ the
+    total force F_z + F3 (``total_force``) or F_z alone; q linear between the samples."""
+    p1, p2, p3, p4, p5 = (float(getattr(mat, f)) for f in ("p1_N_per_m", "p2_N_per_m", "p3_Ns_per_m",
+                                                           "p4_per_m", "p5_s_per_m"))
+
+    def rhs(y, q, qdot):
+        f_plus = max(y[0] + (y[1] if total_force else 0.0), 0.0)
+        k1, d2 = p1 + p4 * f_plus, p3 + p5 * f_plus
+        return np.array([p2 / d2 * (k1 * q - y[0]) + (k1 + p2) * qdot, k3 * qdot - k3 / d3 * y[1]])
+
+    y, out = np.zeros(2), [0.0]
+    for i in range(time.size - 1):
+        h = (time[i + 1] - time[i]) / substeps
+        qdot = (disp[i + 1] - disp[i]) / (time[i + 1] - time[i]) / links
+        for j in range(substeps):
+            q = disp[i] / links + qdot * h * j
+            a = rhs(y, q, qdot)
+            b = rhs(y + 0.5 * h * a, q + 0.5 * h * qdot, qdot)
+            c = rhs(y + 0.5 * h * b, q + 0.5 * h * qdot, qdot)
+            d = rhs(y + h * c, q + h * qdot, qdot)
+            y = y + h / 6.0 * (a + 2 * b + 2 * c + d)
+        out.append(y.sum())
+    return np.array(out)
+
+
+def test_second_arm_force_enters_the_force_dependent_coefficients():
+    """F⁺ in k1 = p1 + p4·F⁺, d2 = p3 + p5·F⁺ is the element's total force F_z + F3 (MODEL.md 2, the
+    generator of rig-example): the model agrees with an independent fine RK4 integration of that law,
+    and not with the law that takes F⁺ of the Zener part alone."""
+    k3, d3, links = 500e3, 25000e3 / 20, 3  # τ3 = 2.5 s, so the arm carries a large share within the record
+    time = np.linspace(0.0, 12.0, 481)
+    disp = 1.2e-3 * np.minimum(time, 12.0 - time) / 6.0  # a ramp to 0.6 mm and back: tension throughout
+    disp[-1] = disp[-2] * 0.5  # end above zero: stays in tension
+    model = sample_force(TRUTH, time, disp, links, {"maxwell2"},
+                         EffectParams(maxwell2_k_N_per_m=k3, maxwell2_d_Ns_per_m=d3))
+    total = _rk4_second_arm(TRUTH, k3, d3, time, disp, links, total_force=True)
+    zener_only = _rk4_second_arm(TRUTH, k3, d3, time, disp, links, total_force=False)
+    assert np.abs(total - zener_only).max() > 200.0  # the two readings differ by 240 N at up to 3200 N
+    np.testing.assert_allclose(model, total, rtol=0, atol=0.2)  # second order: 1.04 N at 4× the interval
+
+
 def test_extended_law_converges_at_second_order():
     time = np.linspace(0.0, 0.3, 31)
     disp = 4e-3 * np.minimum(time, 0.4 - time)
