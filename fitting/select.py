@@ -70,3 +70,41 @@ def best_accepted(candidates: Sequence[T], passes: Callable[[T], bool], gain: Ca
     """The candidate with the largest gain among those that pass (the first on ties), or None."""
     passing = [c for c in candidates if passes(c)]
     return max(passing, key=gain) if passing else None
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldOutRule:
+    """Out-of-sample acceptance of a material effect (:mod:`fitting.material.holdout`).
+
+    The model with and without the candidate are both refitted without each fold of tests and
+    judged on the fold; the candidate is accepted when the held-out RMSE falls by at least
+    ``min_error_drop`` *and* the held-out RMSE of more than ``min_test_share`` of the tests falls.
+    No parameter count or sample size enters: an effect that only fits the fitted tests' noise
+    raises the held-out error (a spurious parameter costs about σ² per parameter and held-out
+    sample set), so the rule binds where the residual is white as well as where it is correlated.
+
+    Attributes:
+        min_error_drop: the held-out RMSE must fall by at least this fraction.
+        min_test_share: the share of tests whose held-out RMSE falls must exceed this.
+    """
+
+    min_error_drop: float = 0.02
+    min_test_share: float = 0.5
+
+    def reasons(self, rmse_before: float, rmse_after: float, per_test_before: dict[str, float],
+                per_test_after: dict[str, float]) -> list[str]:
+        """Why a candidate is not accepted, in words (empty: accepted)."""
+        drop = 1.0 - rmse_after / rmse_before
+        better = sum(per_test_after[k] < v for k, v in per_test_before.items())
+        out = []
+        if not drop >= self.min_error_drop:
+            out.append(f"the held-out RMSE falls by {drop:.2%}, less than {self.min_error_drop:.0%}")
+        if not better > self.min_test_share * len(per_test_before):
+            out.append(f"the held-out RMSE falls on {better} of {len(per_test_before)} tests, "
+                       f"not more than {self.min_test_share:.0%}")
+        return out
+
+
+MATERIAL_HOLDOUT_RULE = HeldOutRule()
+"""The material phase's acceptance (:func:`fitting.material.diagnose_material`): held-out RMSE −2 % and
+better on most held-out tests."""

@@ -2,8 +2,10 @@
 
 Synthetic tests from the virtual testing machine with an effect switched on
 that the diagnosis is not told about; force noise 1 N and displacement noise
-2 µm as in the example data; three tests of three cycles each, so that the
-file stays short.
+2 µm as in the example data; six tests of two cycles each, so that the
+file stays short, made by the virtual machine at 16 steps per recorded sample
+(the fits step once per sample), the second arm's k3 and τ3 drawn by a seeded
+RNG away from the fits' starts.
 """
 
 from __future__ import annotations
@@ -25,16 +27,25 @@ from jaxchain.params import EffectParams, ZenerParams
 from jaxchain.resume import StaleStateError
 
 TRUTH = ZenerParams.from_paper_units(1200.0, 2500.0, 1000.0, 3.0, 1.5)
-LAYOUT = ((0.05e-3, 500.0, 0.05), (0.5e-3, 1000.0, 0.005), (5e-3, 500.0, 5e-4))  # rate m/s, f_max N, interval s
-MAXWELL2 = EffectParams(maxwell2_k_N_per_m=800e3, maxwell2_d_Ns_per_m=40000e3)  # 800 N/mm, 40000 N·s/mm: τ3 = 50 s
+# rate m/s, f_max N, interval s: three rates × two force levels, so that every fold of the held-out judgement
+# (fitting.material.holdout: a Latin square) keeps every rate and level in its training tests
+LAYOUT = tuple((rate, f_max, dt) for rate, dt in ((0.05e-3, 0.05), (0.5e-3, 0.005), (5e-3, 5e-4))
+               for f_max in (400.0, 1000.0))
+_RNG = np.random.default_rng(20261215)
+_K3 = _RNG.uniform(0.58, 0.8) * TRUTH.p1_N_per_m  # away from the start k3 = p1/2 …
+_TAU3 = 10.0 ** _RNG.uniform(1.15, 1.85)  # … and from the starts τ3 = 10 s, 100 s (one per decade)
+MAXWELL2 = EffectParams(maxwell2_k_N_per_m=_K3, maxwell2_d_Ns_per_m=_K3 * _TAU3)
 STIFFENING = EffectParams(stiffening_p6_N_per_m2=1.0e9)  # 1000 N/mm²: k1 +40 % at 1000 N
 NOISE_N = 1.0
 
 
 def _dataset(effects=(), effect_params=None) -> HysteresisData:
+    """Six tests of two cycles from the virtual machine, which steps the law 16 times per recorded sample (the fits
+    step once per sample: the data come from a finer integration than the model that analyses them)."""
     tests = tuple(
-        virtual_tensile_test(TRUTH, 3, rate, 20.0, f_max, dt, cycles=3, force_noise_N=NOISE_N,
-                             displacement_noise_m=2e-6, seed=k, effects=effects, effect_params=effect_params)
+        virtual_tensile_test(TRUTH, 3, rate, 20.0, f_max, dt, cycles=2, force_noise_N=NOISE_N,
+                             displacement_noise_m=2e-6, seed=k, effects=effects, effect_params=effect_params,
+                             ticks_per_sample=16)
         for k, (rate, f_max, dt) in enumerate(LAYOUT)
     )
     return HysteresisData(tests, 3)
@@ -158,19 +169,29 @@ def _within(value, truth, tol=0.25):
     return abs(value - truth) <= tol * abs(truth)
 
 
-def test_diagnosis_finds_a_slow_second_arm_and_resumes(tmp_path):
+def test_diagnosis_finds_a_slow_second_arm_rejects_stiffening_and_resumes(tmp_path):
     data = _dataset(("maxwell2",), MAXWELL2)
     state = tmp_path / "state.json"
     diag = diagnose_material(data, progress=False, state_file=state, base_starts=4)
     assert diag.effects == ("maxwell2",), diag.summary()
     found = diag.effect_params
-    assert _within(found.maxwell2_k_N_per_m, MAXWELL2.maxwell2_k_N_per_m), diag.summary()
-    assert _within(found.maxwell2_d_Ns_per_m, MAXWELL2.maxwell2_d_Ns_per_m), diag.summary()
+    assert _within(found.maxwell2_k_N_per_m, MAXWELL2.maxwell2_k_N_per_m, 0.1), diag.summary()
+    assert _within(found.maxwell2_d_Ns_per_m, MAXWELL2.maxwell2_d_Ns_per_m, 0.1), diag.summary()
+    for name in ("p1_N_per_m", "p2_N_per_m", "p3_Ns_per_m", "p4_per_m", "p5_s_per_m"):
+        assert _within(getattr(diag.params, name), getattr(TRUTH, name), 0.03), (name, diag.summary())
+    # stiffening on top of the second arm: fitted (round 2) and rejected on the held-out tests
+    late = [d for d in diag.decisions if d.name == "stiffening" and d.on_top_of == ("maxwell2",)]
+    assert len(late) == 1 and not late[0].accepted, diag.summary()
+    # (seed 20261215: held-out RMSE 1.551 → 1.461 N, all of it on r0.05_f1000, whose fold has the only other
+    # slow test at 400 N; better on 3 of 6 tests: not on most of them)
+    assert np.isfinite(late[0].heldout_rmse_after_N) and late[0].heldout_tests == 6, diag.summary()
+    assert late[0].heldout_tests_better <= 3 or late[0].heldout_drop < 0.02, diag.summary()
     assert diag.baseline_rmse_N > 5 * diag.noise_N  # the effect is far above the noise …
     assert diag.final_rmse_N <= 1.2 * diag.noise_N, diag.summary()  # … and explained
     assert 0.9 < diag.noise_N < 1.1
     accepted = [d for d in diag.decisions if d.accepted]
-    assert [d.name for d in accepted] == ["maxwell2"] and accepted[0].criterion_gain > 10
+    assert [d.name for d in accepted] == ["maxwell2"] and accepted[0].criterion_gain > 2
+    assert accepted[0].heldout_tests_better > accepted[0].heldout_tests / 2
     assert set(accepted[0].params) == {"maxwell2_k_N_per_m", "maxwell2_d_Ns_per_m", "maxwell2_tau_s"}
     assert diag.decisions[0].name == "maxwell2"  # ranked first (template gain) and fitted first
     assert diag.before.ranking()[0][0] == "maxwell2" and diag.before.statistics["drift_share"] > 0.3
@@ -180,7 +201,9 @@ def test_diagnosis_finds_a_slow_second_arm_and_resumes(tmp_path):
     saved = json.loads(state.read_text())["data"]
     keys = {"+".join(e for e in MATERIAL_EFFECTS if e in {d.name, *d.on_top_of}) for d in diag.decisions}
     fits = {k.removeprefix("fit:") for k in saved if k.startswith("fit:")}
-    assert fits == keys | {"base"} and saved["base"] is not None
+    folds = {f"without fold {k}" for k in range(3)}
+    assert fits == {f"{k}|{f}" for k in keys | {"base"} for f in folds} | keys | {"base"}
+    assert saved["base"] is not None
     again = diagnose_material(data, progress=False, state_file=state, base_starts=4)
     assert set(again.resumed) == {"base_fit"} | fits
     assert again.effects == diag.effects and again.final_rmse_N == pytest.approx(diag.final_rmse_N, rel=1e-12)
@@ -204,5 +227,7 @@ def test_control_without_an_effect_adds_nothing():
     diag = diagnose_material(_dataset(), progress=False, base_starts=4)
     assert diag.effects == (), diag.summary()
     assert diag.decisions and not any(d.accepted for d in diag.decisions)
-    assert all(d.criterion_gain < 10 or d.rmse_drop < 0.02 for d in diag.decisions)
+    # rejected on the held-out tests: the extra parameter fits the fitted tests' noise and nothing else
+    assert all(d.heldout_drop < 0.02 or 2 * d.heldout_tests_better <= d.heldout_tests for d in diag.decisions), \
+        diag.summary()
     assert diag.before.is_noise and diag.final_rmse_N == diag.baseline_rmse_N

@@ -96,6 +96,8 @@ is added.
 
 from .diagnosis import MaterialDecision, MaterialDiagnosis, diagnose_material
 from .extended import FIT_STARTS, EffectFit, effect_values, fit_with_effects, model_residual
+from .holdout import HOLDOUT_FOLDS, HeldOutError, held_out_error, holdout_folds
+from .leftover import MaterialLeftover, material_leftover
 from .residuals import (
     FORCE_BINS,
     NOISE_STRUCTURE_LIMIT,
@@ -108,7 +110,8 @@ from .residuals import (
 from .templates import template_gains
 
 __all__ = [
-    "FIT_STARTS", "FORCE_BINS", "NOISE_STRUCTURE_LIMIT", "EffectFit", "MaterialDecision", "MaterialDiagnosis",
+    "FIT_STARTS", "FORCE_BINS", "HOLDOUT_FOLDS", "NOISE_STRUCTURE_LIMIT", "EffectFit", "HeldOutError",
+    "MaterialDecision", "MaterialDiagnosis", "MaterialLeftover", "held_out_error", "holdout_folds", "material_leftover",
     "ResidualAnalysis", "analyse_residuals", "branch_and_cycle", "diagnose_material", "effect_values",
     "estimate_force_noise", "fit_with_effects", "model_residual", "signature_scores", "template_gains",
 ]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import sys
 import time
 from pathlib import Path
@@ -16,7 +17,7 @@ from jaxchain.resume import Fingerprint, ResumeState, StaleStateError
 
 from ..hysteresis import PAPER_UNITS, PARAMETERS, HysteresisFit, HysteresisProblem, fit_hysteresis
 from ..hysteresis_data import HysteresisData, load_hysteresis
-from ..select import MATERIAL_RULE, SelectionRule, best_accepted, bic
+from ..select import MATERIAL_HOLDOUT_RULE, HeldOutRule, best_accepted, bic
 from .extended import (
     _SI_FIELDS,
     FIT_STARTS,
@@ -30,6 +31,8 @@ from .extended import (
     fit_with_effects,
     model_residual,
 )
+from .holdout import HeldOutError, held_out_error, holdout_folds
+from .leftover import MaterialLeftover, material_leftover
 from .residuals import ResidualAnalysis, analyse_residuals, estimate_force_noise, material_effect_names
 from .templates import template_gains
 
@@ -44,8 +47,15 @@ class MaterialDecision:
         params, std: its reported parameters and their standard deviations (SI, fields of
             :class:`jaxchain.params.EffectParams`; ``maxwell2`` also ``maxwell2_tau_s``).
         evidence: a sentence with the numbers and the verdict.
-        criterion_gain: the BIC gain BIC(without) − BIC(with) (:mod:`fitting.select`).
-        rmse_before_N, rmse_after_N: RMSE of the model without and with it; rmse_drop: 1 − after/before.
+        criterion_gain: the held-out RMSE drop in per cent, 100·(1 − after/before) (the criterion:
+            :class:`fitting.select.HeldOutRule`, :mod:`fitting.material.holdout`).
+        rmse_before_N, rmse_after_N: RMSE of the model without and with it, fitted to all tests;
+            rmse_drop: 1 − after/before.
+        heldout_rmse_before_N, heldout_rmse_after_N: the same models' held-out RMSE (refitted without
+            each fold of tests, evaluated on it); heldout_drop: 1 − after/before.
+        heldout_tests_better, heldout_tests: how many tests' held-out RMSE falls, of how many.
+        bic_gain: BIC(without) − BIC(with) over all samples, white-noise n (for information only: it
+            assumes independent samples, which the residual is not).
         signature_score: the binned score (:func:`fitting.material.residuals.signature_scores`);
         template_gain: the ranking's score (:func:`fitting.material.templates.template_gains`).
         accepted: added to the model.
@@ -64,6 +74,12 @@ class MaterialDecision:
     signature_score: float
     template_gain: float
     accepted: bool
+    heldout_rmse_before_N: float = math.nan
+    heldout_rmse_after_N: float = math.nan
+    heldout_drop: float = math.nan
+    heldout_tests_better: int = 0
+    heldout_tests: int = 0
+    bic_gain: float = math.nan
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +120,12 @@ class MaterialDiagnosis:
     times_s: dict[str, float]
     resumed: tuple[str, ...] = ()
 
+    @property
+    def leftover(self) -> MaterialLeftover:
+        """The final model's residual beyond the noise and its signature (rate, level, cycle, branch,
+        drift; :func:`fitting.material.leftover.material_leftover`)."""
+        return material_leftover(self.after)
+
     def paper_units(self) -> dict[str, dict[str, float | str]]:
         """Final p1–p5 and effect parameters in the paper's units (N/mm, N·s/mm, 1/mm, s/mm, N/mm²)."""
         out: dict[str, dict[str, float | str]] = {name: {"value": float(getattr(self.params, f)) / 1e3, "unit": unit}
@@ -129,6 +151,7 @@ class MaterialDiagnosis:
             "per_test_rmse_before_N": dict(zip(self.before.per_test.test_id, self.before.per_test.rmse_N)),
             "per_test_rmse_after_N": dict(zip(self.after.per_test.test_id, self.after.per_test.rmse_N)),
             "structure_before": self.before.structure_score, "structure_after": self.after.structure_score,
+            "leftover": self.leftover.to_json_dict(),
             "times_s": self.times_s,
         }
 
@@ -138,6 +161,7 @@ class MaterialDiagnosis:
                   f"(effects: {', '.join(self.effects) or 'none'}); noise {self.noise_N:.3f} N")]
         lines += [f"  [{'accepted' if d.accepted else 'rejected'}] {d.evidence}" for d in self.decisions]
         lines.append("  " + ", ".join(f"{k} = {v['value']:.5g} {v['unit']}" for k, v in self.paper_units().items()))
+        lines.append("  " + self.leftover.summary())
         return "\n".join(lines)
 
     def figure(self) -> Figure:
@@ -177,6 +201,8 @@ class _Trial:
     fit: EffectFit
     name: str
     gain: float
+    bic_gain: float
+    held: HeldOutError
     reasons: tuple[str, ...]
     on_top: str
     param_text: str
@@ -194,15 +220,16 @@ def diagnose_material(
     base_starts: int = 16,
     lm_steps: int = 20,
     smoothing: str = "ramps",
-    rule: SelectionRule = MATERIAL_RULE,
+    rule: HeldOutRule = MATERIAL_HOLDOUT_RULE,
 ) -> MaterialDiagnosis:
     """Find the material effects a hysteresis dataset shows beyond the base Zener_M model.
 
     Fit the base model (or take ``base_fit``), analyse its residual, rank the
-    candidates by their templates, fit the ``top`` of them with p1–p5, accept
-    the best one that ``rule`` accepts (:mod:`fitting.select`: BIC gain above 10
-    and an RMSE drop of 2 %), and repeat from the improved model with the
-    remaining candidates (:mod:`fitting.material`).
+    candidates by their templates, fit the ``top`` of them with p1–p5, judge each on
+    held-out tests (:mod:`fitting.material.holdout`: the model with and without it refitted
+    without each fold of tests and evaluated on it), accept the one with the largest held-out
+    RMSE drop among those ``rule`` accepts (:class:`fitting.select.HeldOutRule`: −2 % and better
+    on most tests), and repeat from the improved model with the remaining candidates.
 
     Args:
         data: the tests, or a dataset folder.
@@ -267,13 +294,31 @@ def diagnose_material(
     noise = estimate_force_noise(data)
     scales = _scales(base, arrays)
 
-    def fitted(key: str, starts: np.ndarray, effects: tuple[str, ...]) -> EffectFit:
-        """The fit of ``effects`` from ``starts``, or the one saved under ``key``."""
+    def fitted(key: str, starts: np.ndarray, effects: tuple[str, ...], on=arrays) -> EffectFit:
+        """The fit of ``effects`` from ``starts`` (to the tests ``on`` keeps), or the one saved under ``key``."""
         if f"fit:{key}" in state:
             resumed.append(key)
             return EffectFit.from_json_dict(state[f"fit:{key}"], scales)
-        out = fit_with_effects(problem, effects, starts, scales, lm_steps=lm_steps, arrays=arrays)
+        out = fit_with_effects(problem, effects, starts, scales, lm_steps=lm_steps, arrays=on)
         state[f"fit:{key}"] = out.to_json_dict()
+        return out
+
+    folds = holdout_folds(problem)
+
+    def held_out(key: str, effects: tuple[str, ...], starts_of) -> HeldOutError:
+        """The held-out error of ``effects``, refitted without each fold from ``starts_of(fold)``.
+
+        Each refit is polished by a second run of the solver from its best start (λ reset), so that the
+        model with and without a candidate are compared at converged fits, not at the iteration budget."""
+
+        def refit(k: int, on) -> EffectFit:
+            first = fitted(f"{key}|without fold {k}", starts_of(k), effects, on)
+            return fitted(f"{key}|without fold {k}|polished", np.repeat(first.theta[None, :], FIT_STARTS, axis=0),
+                          effects, on)
+
+        tic = time.perf_counter()
+        out = held_out_error(problem, arrays, folds, refit)
+        times[f"held-out:{key}"] = time.perf_counter() - tic
         return out
 
     # the base model, refined by the same solver as the candidates, so that no candidate is credited
@@ -288,6 +333,9 @@ def diagnose_material(
 
     bic_base = current_bic = bic(current.rss_N2, n, 5)
     base_model, analysis = current, before
+    # the current model's held-out error: the base model refitted without each fold from its full fit
+    current_held = held_out("base", (), lambda k: np.repeat(current.theta[None, :], FIT_STARTS, axis=0))
+    _say(progress, f"held-out folds {folds.tolist()}: base model held-out RMSE {current_held.rmse_N:.4f} N")
     added: list[str] = []
     decisions: list[MaterialDecision] = []
     round_no = 0
@@ -305,22 +353,28 @@ def diagnose_material(
             effects = _order(set(added) | {cand})
             key = "+".join(effects)
             fit_ = fitted(key, _starts(current.theta, cand, scales), effects)
-            _say(progress, f"  {key}: RMSE {fit_.rmse_N:.4f} N")
             times[f"fit:{key}"] = fit_.fit_time_s
-            gain = current_bic - bic(fit_.rss_N2, n, fit_.n_params)
-            reasons = rule.reasons(gain, current.rmse_N, fit_.rmse_N)
+            # the same procedure without each fold: the candidate added to the current model's refit
+            held = held_out(key, effects, lambda k, c=cand, h=current_held: _starts(h.fits[k].theta, c, scales))
+            _say(progress, f"  {key}: RMSE {fit_.rmse_N:.4f} N, held-out {held.rmse_N:.4f} N "
+                           f"(without it {current_held.rmse_N:.4f} N)")
+            reasons = rule.reasons(current_held.rmse_N, held.rmse_N, current_held.per_test_rmse_N,
+                                   held.per_test_rmse_N)
             if cand == "stiffening" and fit_.effect_params.stiffening_p6_N_per_m2 <= 0:
                 reasons.append("p6 ≤ 0 (softening, not the catalog's stiffening)")
             param_text = ", ".join(f"{k} = {v:.4g}" for k, v in fit_.effect_values()[cand].items())
-            trials.append(_Trial(fit_, cand, gain, tuple(reasons), on_top, param_text))
+            gain = 100.0 * (1.0 - held.rmse_N / current_held.rmse_N)
+            trials.append(_Trial(fit_, cand, gain, current_bic - bic(fit_.rss_N2, n, fit_.n_params), held,
+                                 tuple(reasons), on_top, param_text))
         best = best_accepted(trials, lambda t: not t.reasons, lambda t: t.gain)
         for t in trials:
-            decision = _decision(t, t is best, best, round_no, added, current, gains, analysis, noise[0], n, rule)
+            decision = _decision(t, t is best, best, round_no, added, current, current_held, gains, analysis,
+                                 noise[0], n)
             decisions.append(decision)
             _say(progress, f"  {'+' if decision.accepted else '-'} {decision.evidence}")
         if best is None:
             break
-        current, current_bic = best.fit, bic(best.fit.rss_N2, n, best.fit.n_params)
+        current, current_bic, current_held = best.fit, bic(best.fit.rss_N2, n, best.fit.n_params), best.held
         added.append(best.name)
         analysis = analyse_residuals(problem, model_residual(problem, current.params, current.effects,
                                                              current.effect_params, arrays),
@@ -349,21 +403,26 @@ def diagnose_material(
 
 
 def _decision(t: _Trial, accepted: bool, best: _Trial | None, round_no: int, added: list[str], current: EffectFit,
-              gains: dict, analysis: ResidualAnalysis, noise_N: float, n: int, rule: SelectionRule) -> MaterialDecision:
+              current_held: HeldOutError, gains: dict, analysis: ResidualAnalysis, noise_N: float,
+              n: int) -> MaterialDecision:
     """The decision record of a trial, its evidence in words."""
     if accepted:
-        verdict = f"accepted (BIC gain > {rule.min_bic_gain:g} and RMSE drop ≥ {rule.min_error_drop:.0%})"
+        verdict = "accepted (held-out RMSE down and better on most held-out tests)"
     elif t.reasons:
         verdict = "rejected: " + "; ".join(t.reasons)
     else:
-        verdict = f"not added this round: {best.name if best else '?'} has the larger BIC gain"
+        verdict = f"not added this round: {best.name if best else '?'} lowers the held-out RMSE more"
     drop = 1.0 - t.fit.rmse_N / current.rmse_N
+    better = sum(t.held.per_test_rmse_N[k] < v for k, v in current_held.per_test_rmse_N.items())
     template = gains[t.name]["gain"]
     score = analysis.scores[t.name]
     evidence = (f"{t.name} on top of {t.on_top}: RMSE {current.rmse_N:.3f} → {t.fit.rmse_N:.3f} N "
-                f"({drop:+.1%} drop; noise {noise_N:.3f} N), BIC gain {t.gain:.1f} over {n} samples "
-                f"with {t.fit.n_params - current.n_params} more parameter(s); template gain {template:.3f}, "
-                f"binned signature score {score:.3f}; {t.param_text}; {verdict}")
+                f"({drop:+.1%} drop; noise {noise_N:.3f} N); held-out RMSE {current_held.rmse_N:.3f} → "
+                f"{t.held.rmse_N:.3f} N ({t.gain / 100:+.1%}), better on {better} of "
+                f"{len(current_held.per_test_rmse_N)} tests; {t.fit.n_params - current.n_params} more "
+                f"parameter(s) (BIC gain {t.bic_gain:.1f} with n = {n}, not a criterion); template gain "
+                f"{template:.3f}, binned signature score {score:.3f}; {t.param_text}; {verdict}")
     return MaterialDecision(t.name, round_no, tuple(added), t.fit.effect_values()[t.name],
                             t.fit.effect_std.get(t.name, {}), evidence, float(t.gain), current.rmse_N,
-                            t.fit.rmse_N, drop, score, template, accepted)
+                            t.fit.rmse_N, drop, score, template, accepted, current_held.rmse_N, t.held.rmse_N,
+                            t.gain / 100, better, len(current_held.per_test_rmse_N), float(t.bic_gain))

@@ -17,7 +17,8 @@ from jaxchain.effects import EFFECT_FIELDS, REGISTRY
 from jaxchain.params import EffectParams, ZenerParams
 
 from .._lm import gauss_newton_covariance, lm_scan
-from ..hysteresis import HysteresisProblem, value_and_jacobian
+from ..hysteresis import DEFAULT_GUESS, HysteresisProblem, value_and_jacobian
+from ..hysteresis import _as_vector as _vector
 from ..select import bic
 from ..tensile import force_history, material_effects
 
@@ -33,7 +34,9 @@ _SI_FIELDS = tuple(f.name for f in dataclasses.fields(ZenerParams))
 # =========================================================================== the extended model and its fit
 #
 # The fits use one parameter vector for every candidate set: θ = (θ1 … θ5, θk, θτ, θ6) with
-# p = p_ref·e^θ for p1–p5, k3 = k_ref·e^θk, τ3 = τ_ref·e^θτ (d3 = k3·τ3), p6 = p6_ref·θ6, and the
+# p = p_ref·e^θ for p1–p3, p = p_ref·θ for p4, p5 (≥ 0: a base model that compensates a missing
+# effect can drive p5 to ~0, where e^θ would leave the Jacobian no gradient to climb back with),
+# k3 = k_ref·e^θk, τ3 = τ_ref·e^θτ (d3 = k3·τ3), p6 = p6_ref·θ6, and the
 # tensile model with both material effects switched on.  An effect that is not a candidate is held
 # at its neutral value — k3 = 0 (the arm's force stays exactly 0) or p6 = 0 — which gives the base
 # model's numbers exactly (tests/test_material_effects.py), and its parameters are frozen in the
@@ -65,7 +68,7 @@ def _unpack(theta, active, scales):
 
     scales: p_ref (5, SI), k_ref, τ_ref, p6_ref.
     """
-    base = scales[:5] * jnp.exp(theta[:5])
+    base = scales[:5] * jnp.where(_LOG_SCALED, jnp.exp(theta[:5]), theta[:5])
     mat = ZenerParams(*(base[i] for i in range(5)))
     k3 = scales[5] * jnp.exp(theta[5])
     fx = EffectParams(maxwell2_k_N_per_m=active[5] * k3,
@@ -141,13 +144,24 @@ def _arrays(problem: HysteresisProblem) -> _Arrays:
 
 
 def _scales(base: ZenerParams, arrays: _Arrays) -> np.ndarray:
-    """Reference values of θ: the base model's p1–p5, k_ref = p1, τ_ref = 1 s, p6_ref = p1/Δq_max."""
-    ref = np.array([float(getattr(base, f)) for f in _SI_FIELDS])
-    return np.concatenate([ref, [ref[0], 1.0, ref[0] / max(arrays.max_strain_m, 1e-9)]])
+    """Reference values of θ: p1–p5 the base fit's reference (:data:`fitting.hysteresis.DEFAULT_GUESS`),
+    k_ref = the base model's p1, τ_ref = 1 s, p6_ref = p1/Δq_max.
+
+    Not the base model's p1–p5: where the base model compensates a missing effect one of them can
+    collapse (rig-example-like data: p5 → 0.006 N·s/m), and |θ| ≤ 12 about it would bar the true value."""
+    p1 = float(base.p1_N_per_m)
+    return np.concatenate([_vector(DEFAULT_GUESS), [p1, 1.0, p1 / max(arrays.max_strain_m, 1e-9)]])
 
 
-_LOWER = np.array([-_THETA_BOUND] * 7 + [_P6_BOUNDS[0]])
-_UPPER = np.array([_THETA_BOUND] * 7 + [_P6_BOUNDS[1]])
+_LOG_SCALED = np.array([True, True, True, False, False])  # p1–p3 as p_ref·e^θ, p4, p5 as p_ref·θ
+_LINEAR_BOUND = 1.0e3  # p4, p5 ≤ 1000·p_ref
+_LOWER = np.array([-_THETA_BOUND] * 3 + [0.0, 0.0] + [-_THETA_BOUND] * 2 + [_P6_BOUNDS[0]])
+_UPPER = np.array([_THETA_BOUND] * 3 + [_LINEAR_BOUND] * 2 + [_THETA_BOUND] * 2 + [_P6_BOUNDS[1]])
+
+
+def _theta_base(relative: np.ndarray) -> np.ndarray:
+    """θ1 … θ5 of p1–p5 relative to their references (:data:`_LOG_SCALED`)."""
+    return np.where(_LOG_SCALED, np.log(np.maximum(relative, 1e-300)), relative)
 
 
 def _theta_of(mat: ZenerParams, fx: EffectParams, scales: np.ndarray) -> np.ndarray:
@@ -155,7 +169,7 @@ def _theta_of(mat: ZenerParams, fx: EffectParams, scales: np.ndarray) -> np.ndar
     k3 = float(fx.maxwell2_k_N_per_m)
     k3 = k3 if k3 > 0 else float(scales[5])  # an arm that is off: any positive value, it is masked
     return np.concatenate([
-        np.log(np.array([float(getattr(mat, f)) for f in _SI_FIELDS]) / scales[:5]),
+        _theta_base(np.array([float(getattr(mat, f)) for f in _SI_FIELDS]) / scales[:5]),
         [math.log(k3 / scales[5]), math.log(float(fx.maxwell2_d_Ns_per_m) / k3 / scales[6]),
          float(fx.stiffening_p6_N_per_m2) / scales[7]],
     ])
@@ -304,7 +318,7 @@ def model_residual(problem: HysteresisProblem, mat: ZenerParams, effects=(), eff
     effects = _order(effects)
     arrays = _arrays(problem) if arrays is None else arrays
     fx = EffectParams() if effect_params is None else effect_params
-    scales = np.concatenate([[float(getattr(mat, f)) for f in _SI_FIELDS], [1.0, 1.0, 1.0]])
+    scales = np.concatenate([_vector(DEFAULT_GUESS), [1.0, 1.0, 1.0]])
     with jax.enable_x64(True):
         r = np.asarray(_residuals_jit(jnp.asarray(_theta_of(mat, fx, scales)), jnp.asarray(_active(effects)),
                                       jnp.asarray(scales), arrays.dt, arrays.strain, arrays.force, arrays.mask))
