@@ -435,6 +435,7 @@ def _material_json(diag) -> dict:
     return {"material_SI": field_floats(diag.params), "enabled": list(diag.effects),
             "effect_params_SI": field_floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
             "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
+            "leftover": diag.leftover.to_json_dict(),  # the report's "leftover material residual" section
             "decisions": [{"name": d.name, "params": d.params, "evidence": d.evidence,
                            "criterion_gain": d.criterion_gain, "accepted": d.accepted} for d in diag.decisions]}
 

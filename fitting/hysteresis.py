@@ -8,7 +8,9 @@ Many starts spread around that guess run at once (``vmap``): first Adam
 (optax) on the loss, then Levenberg–Marquardt on the residual, whose Jacobian
 comes from forward-mode differentiation (five parameters, long records: no
 trajectory is stored).  The best start is kept; its standard deviations and
-correlations come from the Gauss–Newton (Fisher) approximation at the optimum.
+correlations come from a cluster-robust sandwich at the optimum, one cluster per crosshead
+ramp (the residual is correlated along a ramp; docs/hysteresis.md), the Gauss–Newton (Fisher)
+ones beside them.
 
 Everything runs in float64 (switched on inside the functions).
 """
@@ -267,8 +269,10 @@ class HysteresisFit:
 
     Attributes:
         params: fitted parameters, SI units (floats).
-        std: their standard deviations (Gauss–Newton/Fisher), SI units.
-        correlations: correlation matrix of (p1 … p5), shape (5, 5).
+        std: their standard deviations, SI units: cluster-robust over the crosshead ramps
+            (:func:`cluster_robust_covariance`, docs/hysteresis.md), which counts the residual's
+            correlation along a ramp; the interval ±2·std is the one reported.
+        correlations: correlation matrix of (p1 … p5), shape (5, 5), of the same covariance.
         rmse_N: RMS force residual over all samples of all tests.
         per_test_rmse_N: RMS force residual of each test, by test_id.
         loss_N2: the loss at the optimum, mean squared force residual.
@@ -296,6 +300,8 @@ class HysteresisFit:
     compile_time_s: float
     fit_time_s: float
     fit_cpu_time_s: float
+    fisher_std: ZenerParams | None = None
+    """The Gauss–Newton (Fisher) standard deviations σ²(JᵀJ)⁻¹, white-residual theory, for comparison."""
 
     @property
     def starts_at_best(self) -> int:
@@ -306,7 +312,8 @@ class HysteresisFit:
         """{'p1': {'value', 'unit', 'std'}, …} in the paper's units (N/mm, N·s/mm, 1/mm, s/mm)."""
         return {
             name: {"value": float(getattr(self.params, f)) / 1e3, "unit": unit,
-                   "std": float(getattr(self.std, f)) / 1e3}
+                   "std": float(getattr(self.std, f)) / 1e3,
+                   "std_fisher": float(getattr(self.fisher_std or self.std, f)) / 1e3}
             for name, unit, f in zip(PARAMETERS, PAPER_UNITS, _SI_FIELDS)
         }
 
@@ -479,13 +486,16 @@ def fit_hysteresis(
                    compile_time, fit_time, fit_cpu)
 
 
-def ramp_clusters(problem: HysteresisProblem) -> np.ndarray:
-    """The crosshead ramp of every padded sample, shape (T·n,): one label per test, cycle and branch
-    (:func:`fitting.material.residuals.branch_and_cycle`); padding gets its own labels."""
+def ramp_clusters(problem: HysteresisProblem, width: int | None = None) -> np.ndarray:
+    """The crosshead ramp of every padded sample, shape (T·width,): one label per test, cycle and branch
+    (:func:`fitting.material.residuals.branch_and_cycle`); padding gets its own labels.
+
+    Args:
+        problem: the tests; width: the padded record length (default the problem's own)."""
     from .material.residuals import branch_and_cycle
 
-    labels = np.empty(problem.mask.shape, np.int64)
-    width = problem.mask.shape[1]
+    width = problem.mask.shape[1] if width is None else width
+    labels = np.empty((problem.mask.shape[0], width), np.int64)
     for i, d in enumerate(problem.drive_displacement_m):
         loading, cycle = branch_and_cycle(np.asarray(d))
         ramp = 2 * cycle + (~loading)
@@ -529,7 +539,8 @@ def _result(
     """Statistics of the optimum θ (5,) from its residuals r (M,) and ∂r/∂θ (M, 5)."""
     values = problem.reference_si * np.exp(theta)
     n = problem.n_samples
-    cov = gauss_newton_covariance(jac_theta, float(r @ r), n) * np.outer(values, values)  # θ → p = p_ref·e^θ
+    fisher = gauss_newton_covariance(jac_theta, float(r @ r), n) * np.outer(values, values)  # θ → p = p_ref·e^θ
+    cov = cluster_robust_covariance(jac_theta, r, ramp_clusters(problem)) * np.outer(values, values)
     std = np.sqrt(np.diag(cov))
     per_test = r.reshape(problem.mask.shape)
     counts = problem.mask.sum(axis=1)
@@ -550,6 +561,7 @@ def _result(
         compile_time_s=compile_time,
         fit_time_s=fit_time,
         fit_cpu_time_s=fit_cpu,
+        fisher_std=ZenerParams(*(float(s) for s in np.sqrt(np.diag(fisher)))),
     )
 
 

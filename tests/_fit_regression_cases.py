@@ -38,7 +38,7 @@ def _tensile(effects=(), effect_params=None) -> HysteresisData:
 def hysteresis_case() -> dict:
     """p1–p5 (SI), their std, the loss of every start: 6 starts, 10 Adam and 6 LM steps."""
     fit = fit_hysteresis(_tensile(), starts=6, adam_steps=10, lm_steps=6, batch_starts=3)
-    return {"params_si": _floats(fit.params), "std_si": _floats(fit.std),
+    return {"params_si": _floats(fit.params), "std_si": _floats(fit.fisher_std),
             "start_losses_N2": fit.start_losses_N2.tolist(), "rmse_N": fit.rmse_N}
 
 

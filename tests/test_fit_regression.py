@@ -3,7 +3,10 @@
 tests/fixtures/fit_regression.json holds the results of the small fits of
 tests/_fit_regression_cases.py as the pre-refactor code (commit 8bec030)
 computed them, with the command that made it; here the current code runs the
-same fits.  Tolerances: p1–p5 to 1e-6 relative, the spectral fits to 1e-4
+same fits.  The material diagnosis is no longer compared: F⁺ of k1, d2 became the
+element's total force and effects are accepted on held-out tests (issues 13, 14),
+which change its results by design; tests/test_material_effects.py checks it
+against the truth instead.  Tolerances: p1–p5 to 1e-6 relative, the spectral fits to 1e-4
 (float32 simulations), the close-loop report the same decisions and numbers.
 """
 
@@ -42,17 +45,6 @@ def test_hysteresis_fit_is_unchanged():
     np.testing.assert_allclose(now["params_si"], before["params_si"], rtol=1e-6)
     np.testing.assert_allclose(now["start_losses_N2"], before["start_losses_N2"], rtol=1e-6)
     np.testing.assert_allclose(now["std_si"], before["std_si"], rtol=1e-6)
-
-
-def test_material_diagnosis_is_unchanged():
-    now, before = cases.material_case(), SAVED["material"]
-    assert now["effects"] == before["effects"]
-    assert [(d["name"], d["accepted"]) for d in now["decisions"]] == [(d["name"], d["accepted"])
-                                                                      for d in before["decisions"]]
-    np.testing.assert_allclose(now["params_si"], before["params_si"], rtol=1e-6)
-    np.testing.assert_allclose(now["maxwell2_si"], before["maxwell2_si"], rtol=1e-6)
-    np.testing.assert_allclose([d["delta_bic"] for d in now["decisions"]],
-                               [d["delta_bic"] for d in before["decisions"]], rtol=1e-6)
 
 
 @pytest.mark.slow

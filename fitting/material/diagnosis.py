@@ -102,6 +102,8 @@ class MaterialDiagnosis:
             "fit:<effects>", "total"), compilation included.
         resumed: the state-file entries reused instead of computed: "base_fit" (p1–p5 of
             :func:`fitting.fit_hysteresis`), "base" (its refinement), "<effects>" (candidate fits).
+        std: standard deviations of the final model's parameters, SI, {field: std} (fields of
+            ZenerParams and EffectParams, ``maxwell2_tau_s``): cluster-robust over the crosshead ramps.
     """
 
     baseline_rmse_N: float
@@ -119,6 +121,7 @@ class MaterialDiagnosis:
     problem: HysteresisProblem
     times_s: dict[str, float]
     resumed: tuple[str, ...] = ()
+    std: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def leftover(self) -> MaterialLeftover:
@@ -127,18 +130,19 @@ class MaterialDiagnosis:
         return material_leftover(self.after)
 
     def paper_units(self) -> dict[str, dict[str, float | str]]:
-        """Final p1–p5 and effect parameters in the paper's units (N/mm, N·s/mm, 1/mm, s/mm, N/mm²)."""
-        out: dict[str, dict[str, float | str]] = {name: {"value": float(getattr(self.params, f)) / 1e3, "unit": unit}
-               for name, unit, f in zip(PARAMETERS, PAPER_UNITS, _SI_FIELDS)}
-        values = effect_values(self.effects, self.effect_params)
-        if "maxwell2" in values:
-            v = values["maxwell2"]
-            out["k3"] = {"value": v["maxwell2_k_N_per_m"] / 1e3, "unit": "N/mm"}
-            out["d3"] = {"value": v["maxwell2_d_Ns_per_m"] / 1e3, "unit": "N·s/mm"}
-            out["tau3"] = {"value": v["maxwell2_tau_s"], "unit": "s"}
-        if "stiffening" in values:
-            out["p6"] = {"value": values["stiffening"]["stiffening_p6_N_per_m2"] / 1e6, "unit": "N/mm²"}
-        return out
+        """Final p1–p5 and effect parameters in the paper's units (N/mm, N·s/mm, 1/mm, s/mm, N/mm²), each
+        {"value", "unit", "std"} (std NaN where not known)."""
+        values = {f: float(getattr(self.params, f)) for f in _SI_FIELDS}
+        for v in effect_values(self.effects, self.effect_params).values():
+            values.update(v)
+        names = [(n, u, f, 1e3) for n, u, f in zip(PARAMETERS, PAPER_UNITS, _SI_FIELDS)]
+        if "maxwell2" in self.effects:
+            names += [("k3", "N/mm", "maxwell2_k_N_per_m", 1e3), ("d3", "N·s/mm", "maxwell2_d_Ns_per_m", 1e3),
+                      ("tau3", "s", "maxwell2_tau_s", 1.0)]
+        if "stiffening" in self.effects:
+            names.append(("p6", "N/mm²", "stiffening_p6_N_per_m2", 1e6))
+        return {n: {"value": values[f] / scale, "unit": u, "std": self.std.get(f, math.nan) / scale}
+                for n, u, f, scale in names}
 
     def to_json_dict(self) -> dict:
         """A JSON-ready summary (numbers, decisions, per-test RMSE before and after)."""
@@ -306,18 +310,10 @@ def diagnose_material(
     folds = holdout_folds(problem)
 
     def held_out(key: str, effects: tuple[str, ...], starts_of) -> HeldOutError:
-        """The held-out error of ``effects``, refitted without each fold from ``starts_of(fold)``.
-
-        Each refit is polished by a second run of the solver from its best start (λ reset), so that the
-        model with and without a candidate are compared at converged fits, not at the iteration budget."""
-
-        def refit(k: int, on) -> EffectFit:
-            first = fitted(f"{key}|without fold {k}", starts_of(k), effects, on)
-            return fitted(f"{key}|without fold {k}|polished", np.repeat(first.theta[None, :], FIT_STARTS, axis=0),
-                          effects, on)
-
+        """The held-out error of ``effects``, refitted without each fold from ``starts_of(fold)``."""
         tic = time.perf_counter()
-        out = held_out_error(problem, arrays, folds, refit)
+        out = held_out_error(problem, arrays, folds,
+                             lambda k, on: fitted(f"{key}|without fold {k}", starts_of(k), effects, on))
         times[f"held-out:{key}"] = time.perf_counter() - tic
         return out
 
@@ -399,6 +395,7 @@ def diagnose_material(
         problem=problem,
         times_s=times,
         resumed=tuple(resumed),
+        std={**current.params_std, **{k: v for e in current.effect_std.values() for k, v in e.items()}},
     )
 
 

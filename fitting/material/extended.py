@@ -16,8 +16,14 @@ import numpy as np
 from jaxchain.effects import EFFECT_FIELDS, REGISTRY
 from jaxchain.params import EffectParams, ZenerParams
 
-from .._lm import gauss_newton_covariance, lm_scan
-from ..hysteresis import DEFAULT_GUESS, HysteresisProblem, value_and_jacobian
+from .._lm import lm_scan
+from ..hysteresis import (
+    DEFAULT_GUESS,
+    HysteresisProblem,
+    cluster_robust_covariance,
+    ramp_clusters,
+    value_and_jacobian,
+)
 from ..hysteresis import _as_vector as _vector
 from ..select import bic
 from ..tensile import force_history, material_effects
@@ -200,10 +206,11 @@ class EffectFit:
         rss_N2: sum of squared force residuals over all samples.
         n_samples: number of samples n.
         n_params: number of fitted parameters k.
-        effect_std: standard deviations of the effects' reported parameters
-            (Gauss–Newton/Fisher), {name: {param: std}}, SI.
+        effect_std: standard deviations of the effects' reported parameters, {name: {param: std}}, SI:
+            cluster-robust over the crosshead ramps (:func:`fitting.hysteresis.cluster_robust_covariance`).
         starts: number of starts; start_rss_N2: the final RSS of every start.
         fit_time_s: wall time of the fit (compilation included).
+        params_std: standard deviations of p1–p5 the same way, {field of ZenerParams: std}, SI.
     """
 
     effects: tuple[str, ...]
@@ -217,6 +224,7 @@ class EffectFit:
     starts: int
     start_rss_N2: np.ndarray
     fit_time_s: float
+    params_std: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def rmse_N(self) -> float:
@@ -237,7 +245,7 @@ class EffectFit:
         return {"effects": list(self.effects), "theta": self.theta.tolist(), "rss_N2": self.rss_N2,
                 "n_samples": self.n_samples, "n_params": self.n_params, "effect_std": self.effect_std,
                 "starts": self.starts, "start_rss_N2": np.asarray(self.start_rss_N2).tolist(),
-                "fit_time_s": self.fit_time_s}
+                "fit_time_s": self.fit_time_s, "params_std": self.params_std}
 
     @classmethod
     def from_json_dict(cls, d: dict, scales: np.ndarray) -> EffectFit:
@@ -246,7 +254,8 @@ class EffectFit:
         theta = np.array(d["theta"])
         mat, fx = _params_at(theta, effects, scales)
         return cls(effects, mat, fx, theta, float(d["rss_N2"]), int(d["n_samples"]), int(d["n_params"]),
-                   d["effect_std"], int(d["starts"]), np.array(d["start_rss_N2"]), float(d["fit_time_s"]))
+                   d["effect_std"], int(d["starts"]), np.array(d["start_rss_N2"]), float(d["fit_time_s"]),
+                   dict(d.get("params_std", {})))
 
 
 def effect_values(effects, fx: EffectParams) -> dict[str, dict[str, float]]:
@@ -296,9 +305,14 @@ def fit_with_effects(
         raise RuntimeError(f"every start of the fit with {list(effects)} diverged")
     th = theta[best]
     mat, fx = _params_at(th, effects, scales)
-    # Fisher covariance of the fitted entries of θ; delta method to the reported SI parameters
+    # covariance of the fitted entries of θ, robust to the residual's correlation along each crosshead
+    # ramp (docs/hysteresis.md); delta method to the reported SI parameters
     n, on = arrays.n_samples, np.flatnonzero(active)
-    cov = gauss_newton_covariance(jac, float(r @ r), n, active)
+    cov = np.zeros((_N_THETA, _N_THETA))
+    cov[np.ix_(on, on)] = cluster_robust_covariance(jac[:, on], r, ramp_clusters(problem, arrays.shape[1]))
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    base_si = np.array([float(getattr(mat, f)) for f in _SI_FIELDS])
+    params_std = dict(zip(_SI_FIELDS, np.where(_LOG_SCALED, base_si, scales[:5]) * sd[:5]))
     std = {}
     if "maxwell2" in effects:
         v = effect_values(effects, fx)["maxwell2"]
@@ -309,7 +323,7 @@ def fit_with_effects(
     if "stiffening" in effects:
         std["stiffening"] = {"stiffening_p6_N_per_m2": float(scales[7]) * math.sqrt(max(cov[7, 7], 0.0))}
     return EffectFit(effects, mat, fx, th, float(cost[best]), n, int(on.size), std, int(starts.shape[0]), cost,
-                     elapsed)
+                     elapsed, {k: float(v) for k, v in params_std.items()})
 
 
 def model_residual(problem: HysteresisProblem, mat: ZenerParams, effects=(), effect_params: EffectParams | None = None,
