@@ -127,21 +127,23 @@ def compare(data: HysteresisData, starts: int, truth: ZenerParams | None) -> Non
           f"time ratio scipy/JAX = {scipy_wall / fit.fit_time_s:.2f} (wall), "
           f"{scipy_cpu / fit.fit_cpu_time_s:.2f} (CPU)")
     print(f"fit_hysteresis end to end, compilation apart (displacement smoothing, fit, statistics): {end_to_end:.1f} s")
-    print("std (Gauss–Newton):", ", ".join(f"{n} {e['std']:.3g} {e['unit']}" for n, e in fit.paper_units().items()))
+    print("std (ramp clusters):", ", ".join(f"{n} {e['std']:.3g} {e['unit']}" for n, e in fit.paper_units().items()))
     print("per-test RMSE (N):", ", ".join(f"{k} {v:.3f}" for k, v in fit.per_test_rmse_N.items()))
 
 
 def recovery(data: HysteresisData, starts: int, truth: ZenerParams, label: str) -> None:
-    """Fitted against known parameters: deviation in % and in standard deviations."""
+    """Fitted against known parameters: deviation in %, in the reported (ramp-cluster) std and in the Fisher std."""
     fit = fit_hysteresis(data, starts=starts)
     print(f"\n{label}: RMSE {fit.rmse_N:.4f} N, {fit.starts_at_best}/{starts} starts at best, "
           f"fit {fit.fit_time_s:.1f} s + compile {fit.compile_time_s:.1f} s")
-    print("| parameter | truth | fitted | std | deviation (%) | deviation (std) |")
-    print("|---|---|---|---|---|---|")
+    print("| parameter | truth | fitted | std | deviation (%) | deviation (std) | Fisher std "
+          "| deviation (Fisher std) |")
+    print("|---|---|---|---|---|---|---|---|")
     for (name, entry), true in zip(fit.paper_units().items(), _paper(truth)):
         dev = entry["value"] - true
         print(f"| {name} ({entry['unit']}) | {true:.5g} | {entry['value']:.5g} | {entry['std']:.3g} | "
-              f"{100 * dev / true:+.3f} | {dev / entry['std']:+.2f} |")
+              f"{100 * dev / true:+.3f} | {dev / entry['std']:+.2f} | {entry['std_fisher']:.3g} | "
+              f"{dev / entry['std_fisher']:+.2f} |")
 
 
 def fisher_check(truth: ZenerParams, starts: int) -> None:
@@ -208,6 +210,8 @@ def main() -> None:
     parser.add_argument("--smoothing-study", action="store_true", help="compare the displacement smoothings")
     parser.add_argument("--integrator-study", action="store_true",
                         help="the material law's step per sample against force_step, at truth.toml")
+    parser.add_argument("--recovery", action="store_true",
+                        help="fit the dataset and compare with its truth.toml (deviations in both std)")
     parser.add_argument("--fisher-check", action="store_true",
                         help="synthetic tests with the dataset's truth.toml: deviations in units of the stated std")
     args = parser.parse_args()
@@ -218,13 +222,15 @@ def main() -> None:
         return
     truth_file = args.dataset / "truth.toml"
     truth = load_params(truth_file).material if truth_file.exists() else None
-    if (args.fisher_check or args.integrator_study) and truth is None:
-        raise SystemExit(f"--fisher-check and --integrator-study need {truth_file}")
+    if (args.fisher_check or args.integrator_study or args.recovery) and truth is None:
+        raise SystemExit(f"--fisher-check, --integrator-study and --recovery need {truth_file}")
     if args.fisher_check:
         fisher_check(truth, args.starts)
         return
     data = load_hysteresis(args.dataset)
-    if args.integrator_study:
+    if args.recovery:
+        recovery(data, args.starts, truth, str(args.dataset))
+    elif args.integrator_study:
         integrator_study(data, truth)
     elif args.smoothing_study:
         smoothing_study(data, args.starts, truth)
