@@ -527,9 +527,9 @@ def cluster_robust_covariance(jacobian: np.ndarray, residual: np.ndarray, cluste
     labels, index = np.unique(clusters, return_inverse=True)
     g = np.zeros((labels.size, jac.shape[1]))
     np.add.at(g, index, scores)
-    used = np.count_nonzero(np.any(g != 0.0, axis=1))
+    used = int(np.count_nonzero(np.any(g != 0.0, axis=1)))
     bread = np.linalg.pinv(jac.T @ jac)
-    return bread @ (g.T @ g) @ bread * used / max(used - 1, 1)
+    return bread @ (g.T @ g) @ bread * (used / max(used - 1, 1))
 
 
 def _result(
