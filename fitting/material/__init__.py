@@ -6,8 +6,8 @@ force residual (measured − model), rank the material effects of the catalog
 (the ``"material"`` entries of :data:`jaxchain.effects.REGISTRY`) by how well the residual's
 structure matches each one's signature, fit the top candidates together with
 p1–p5 (the same tensile model with the effect switched on,
-:mod:`fitting.tensile`), and keep an effect only when a penalised criterion
-says it explains the residual.  Effects are added one after another, each
+:mod:`fitting.tensile`), and keep an effect only when it predicts held-out
+tests better.  Effects are added one after another, each
 round starting from the model improved by the previous one.
 
 Residual analysis (:mod:`~fitting.material.residuals`)
@@ -78,20 +78,18 @@ parameters, from its registry entry, all at once:
 stiffness p1/2; ``stiffening`` p6 from 0 to a doubling of k1 at the largest
 deformation; p1–p5 start from the model it is added to).  The base fit is
 first refined by the same solver, so that no candidate is credited with what
-more iterations of the base model would have given.  Candidates are compared
-by the Bayesian information criterion over all samples,
-BIC = n·ln(RSS/n) + k·ln n.  One is **accepted only if the BIC gain
-BIC(without) − BIC(with) exceeds 10** ("very strong" evidence on Kass and
-Raftery's scale) **and the RMSE falls by at least 2 %**
-(:data:`fitting.select.MATERIAL_RULE`, the rule the close loop shares).  The
-second condition is needed: BIC assumes white residuals, but the
-displacement noise reaches the model through the fitted crosshead ramps as
-an error correlated along each ramp, which any extra parameter can partly
-absorb — on the synthetic control without an effect (tests) both candidates
-reach BIC gains of 41 and 50 while the RMSE falls by 0.8–0.9 %.  Of the candidates
-that pass in a round the one with the largest BIC gain is added; the next round
-looks for a further effect on top of it.  On data without an effect nothing
-is added.
+more iterations of the base model would have given.  A candidate is judged
+**on tests it was not fitted to** (:mod:`~fitting.material.holdout`): the
+model with and without it are refitted without each of three folds of tests
+(a Latin square over rate × level) and predict the fold; it is **accepted
+only if the held-out RMSE falls by at least 2 % and falls on more than half
+of the tests** (:class:`fitting.select.HeldOutRule`).  No parameter count or
+sample size enters, so the residual's correlation along each crosshead ramp
+(which made a BIC over all samples credit any extra parameter) does not
+either.  Of the candidates that pass in a round the one with the largest
+held-out drop is added; the next round looks for a further effect on top of
+it.  On data without an effect nothing is added.  What the final model
+leaves above the noise is summarised by :mod:`~fitting.material.leftover`.
 """
 
 from .diagnosis import MaterialDecision, MaterialDiagnosis, diagnose_material
