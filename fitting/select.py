@@ -78,7 +78,11 @@ class HeldOutRule:
 
     The model with and without the candidate are both refitted without each fold of tests and
     judged on the fold; the candidate is accepted when the held-out RMSE falls by at least
-    ``min_error_drop`` *and* the held-out RMSE of more than ``min_test_share`` of the tests falls.
+    ``min_error_drop``, the held-out RMSE of more than ``min_test_share`` of the tests falls, *and* the
+    fit to all tests lowers the RMSE by ``min_fit_drop`` (the effect explains a material share of the
+    residual: with few tests the folds' refits move more than a negligible effect adds, and a held-out
+    gain that the fit itself does not show is that spread — a 74 µs arm on three tests of stiffening data:
+    held-out −2.3 %, fit −0.3 %).
     No parameter count or sample size enters: an effect that only fits the fitted tests' noise
     raises the held-out error (a spurious parameter costs about σ² per parameter and held-out
     sample set), so the rule binds where the residual is white as well as where it is correlated.
@@ -86,15 +90,19 @@ class HeldOutRule:
     Attributes:
         min_error_drop: the held-out RMSE must fall by at least this fraction.
         min_test_share: the share of tests whose held-out RMSE falls must exceed this.
+        min_fit_drop: the RMSE of the fit to all tests must fall by at least this fraction.
     """
 
     min_error_drop: float = 0.02
     min_test_share: float = 0.5
+    min_fit_drop: float = 0.02
 
     def reasons(self, rmse_before: float, rmse_after: float, per_test_before: dict[str, float],
-                per_test_after: dict[str, float]) -> list[str]:
-        """Why a candidate is not accepted, in words (empty: accepted)."""
+                per_test_after: dict[str, float], fit_rmse_before: float, fit_rmse_after: float) -> list[str]:
+        """Why a candidate is not accepted, in words (empty: accepted); held-out RMSE before and after, per
+        test, and the RMSE of the fits to all tests."""
         drop = 1.0 - rmse_after / rmse_before
+        fit_drop = 1.0 - fit_rmse_after / fit_rmse_before
         better = sum(per_test_after[k] < v for k, v in per_test_before.items())
         out = []
         if not drop >= self.min_error_drop:
@@ -102,9 +110,11 @@ class HeldOutRule:
         if not better > self.min_test_share * len(per_test_before):
             out.append(f"the held-out RMSE falls on {better} of {len(per_test_before)} tests, "
                        f"not more than {self.min_test_share:.0%}")
+        if not fit_drop >= self.min_fit_drop:
+            out.append(f"the fit to all tests lowers the RMSE by {fit_drop:.2%}, less than {self.min_fit_drop:.0%}")
         return out
 
 
 MATERIAL_HOLDOUT_RULE = HeldOutRule()
-"""The material phase's acceptance (:func:`fitting.material.diagnose_material`): held-out RMSE −2 % and
-better on most held-out tests."""
+"""The material phase's acceptance (:func:`fitting.material.diagnose_material`): held-out RMSE −2 %,
+better on most held-out tests, and the fit's RMSE −2 %."""

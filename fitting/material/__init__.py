@@ -83,7 +83,8 @@ more iterations of the base model would have given.  A candidate is judged
 model with and without it are refitted without each of three folds of tests
 (a Latin square over rate × level) and predict the fold; it is **accepted
 only if the held-out RMSE falls by at least 2 % and falls on more than half
-of the tests** (:class:`fitting.select.HeldOutRule`).  No parameter count or
+of the tests, and the fit to all tests lowers the RMSE by 2 %**
+(:class:`fitting.select.HeldOutRule`).  No parameter count or
 sample size enters, so the residual's correlation along each crosshead ramp
 (which made a BIC over all samples credit any extra parameter) does not
 either.  Of the candidates that pass in a round the one with the largest

@@ -233,7 +233,8 @@ def diagnose_material(
     held-out tests (:mod:`fitting.material.holdout`: the model with and without it refitted
     without each fold of tests and evaluated on it), accept the one with the largest held-out
     RMSE drop among those ``rule`` accepts (:class:`fitting.select.HeldOutRule`: −2 % and better
-    on most tests), and repeat from the improved model with the remaining candidates.
+    on most tests, and −2 % in the fit to all tests), and repeat from the improved model with the
+    remaining candidates.
 
     Args:
         data: the tests, or a dataset folder.
@@ -355,7 +356,7 @@ def diagnose_material(
             _say(progress, f"  {key}: RMSE {fit_.rmse_N:.4f} N, held-out {held.rmse_N:.4f} N "
                            f"(without it {current_held.rmse_N:.4f} N)")
             reasons = rule.reasons(current_held.rmse_N, held.rmse_N, current_held.per_test_rmse_N,
-                                   held.per_test_rmse_N)
+                                   held.per_test_rmse_N, current.rmse_N, fit_.rmse_N)
             if cand == "stiffening" and fit_.effect_params.stiffening_p6_N_per_m2 <= 0:
                 reasons.append("p6 ≤ 0 (softening, not the catalog's stiffening)")
             param_text = ", ".join(f"{k} = {v:.4g}" for k, v in fit_.effect_values()[cand].items())
@@ -404,7 +405,7 @@ def _decision(t: _Trial, accepted: bool, best: _Trial | None, round_no: int, add
               n: int) -> MaterialDecision:
     """The decision record of a trial, its evidence in words."""
     if accepted:
-        verdict = "accepted (held-out RMSE down and better on most held-out tests)"
+        verdict = "accepted (held-out RMSE −2 % and better on most held-out tests, fit RMSE −2 %)"
     elif t.reasons:
         verdict = "rejected: " + "; ".join(t.reasons)
     else:
