@@ -50,7 +50,11 @@ def prepare(pkg, B: int, N: int, dtype, small: bool | None, blocks: int):
     h, M, _ = sub["simulate"].choose_time_step(model, p)
     if small is None:
         small = sub["stepper"].relaxation_is_small(p, h)
-    cfg = sub["stepper"].StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=small)
+    stepper = sub["stepper"]
+    if hasattr(stepper, "TimeStep"):  # the step as traced values (an argument of the compiled call)
+        cfg, ts = stepper.StepperConfig(link_axis=0), (stepper.time_step(model.rig.sample_rate_hz, h, M, small, dtype),)
+    else:
+        cfg, ts = stepper.StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=small), ()
     eng = sub["engine"]
     mesh = eng.variant_mesh()
     chunk, chunks = eng.chunk_layout(B, eng.DEFAULT_CHUNK, mesh.devices.size)
@@ -59,10 +63,10 @@ def prepare(pkg, B: int, N: int, dtype, small: bool | None, blocks: int):
     pc = jax.device_put(eng.to_chunks(p, chunk, chunks, dtype), sharding)
     state = {"s": jax.device_put(eng.initial_chunks(model, chunk, chunks, sections, dtype), sharding)}
     k0 = jnp.asarray(0, jnp.int32)
-    compiled = eng.chunked_advance(model, cfg, blocks, mesh).lower(pc, state["s"], k0).compile()
+    compiled = eng.chunked_advance(model, cfg, blocks, mesh).lower(*ts, pc, state["s"], k0).compile()
 
     def call():
-        state["s"], _ = compiled(pc, state["s"], k0)
+        state["s"], _ = compiled(*ts, pc, state["s"], k0)
         jax.block_until_ready(state["s"])
 
     call()

@@ -23,7 +23,7 @@ import jax, jax.numpy as jnp
 from jaxchain import build_model, load_params, load_rig
 from jaxchain.params import FrictionParams
 from jaxchain.simulate import choose_time_step
-from jaxchain.stepper import StepperConfig, simulate_records
+from jaxchain.stepper import StepperConfig, simulate_records, time_step
 from fitting.spectra import welch_psd
 mode, duration, K, repeats = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 model = build_model(load_rig(), K)
@@ -33,8 +33,9 @@ samples = int(duration * 500)
 def loss(theta, checkpoint=False):
     p = dataclasses.replace(base, friction=FrictionParams(theta[0], theta[1], theta[2]))
     p = jax.tree_util.tree_map(lambda x: jnp.reshape(jnp.asarray(x, jnp.float32), (1, 1)), p)
-    cfg = StepperConfig(h, M, link_axis=1, small_relaxation=True, checkpoint_samples=checkpoint)
-    rec = simulate_records(model, cfg, p, 1, samples, jnp.float32)
+    # reverse mode needs a static step count per sample (step_bound); forward mode runs the traced one
+    cfg = StepperConfig(link_axis=1, checkpoint_samples=checkpoint, step_bound=M if checkpoint else 0)
+    rec = simulate_records(model, cfg, time_step(500.0, h, M, True, jnp.float32), p, 1, samples, jnp.float32)
     _, psd = welch_psd(rec["accel_m_s2"][10000:], 500.0, 2048)
     return jnp.mean(10 * jnp.log10(psd + 1e-8))
 theta = jnp.array([0.18, 0.25, 2e-4], jnp.float32)

@@ -58,7 +58,6 @@ def step_costs(dtype_name: str) -> dict:
 
     from jaxchain import build_model, load_rig
     from jaxchain.bench import variant_params
-    from jaxchain.sensor import logger_filter
     from jaxchain.simulate import broadcast_params, choose_time_step
     from jaxchain.stepper import (
         StepperConfig,
@@ -66,6 +65,7 @@ def step_costs(dtype_name: str) -> dict:
         drive_terms,
         initial_state,
         relaxation_is_small,
+        time_step,
         variant_constants,
     )
 
@@ -74,14 +74,14 @@ def step_costs(dtype_name: str) -> dict:
     B, n = 64, model.segments
     p = variant_params(B)
     h, M, _ = choose_time_step(model, p)
-    cfg = StepperConfig(dt_s=h, steps_per_sample=M, small_relaxation=relaxation_is_small(p, h))
-    sos = logger_filter(model.rig.sample_rate_hz, h)
+    small = relaxation_is_small(p, h)
+    ts = time_step(model.rig.sample_rate_hz, h, M, small, dtype)
     pb = broadcast_params(p, B, dtype)
-    st = initial_state(model, B, sos.shape[0], dtype)
+    st = initial_state(model, B, ts.sos.shape[0], dtype)
 
     def step(p_, s_):
         d = drive_terms(model, p_, s_.step.astype(dtype) * h, h)
-        return chain_step(model, cfg, sos, p_, variant_constants(model, p_), d, s_)
+        return chain_step(model, StepperConfig(), ts, p_, variant_constants(model, p_), d, s_, small)
 
     compiled = jax.jit(step).lower(pb, st).compile()
     ca = compiled.cost_analysis()

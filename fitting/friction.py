@@ -47,9 +47,8 @@ from jaxchain.params import (
 )
 from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset, Run
-from jaxchain.sensor import logger_filter
 from jaxchain.simulate import choose_time_step
-from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records
+from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records, time_step
 
 from ._lm import SPECTRAL, gauss_newton_covariance, lm_host
 from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
@@ -195,8 +194,8 @@ class RailSimulator:
         probe = jax.tree_util.tree_map(np.asarray, probe)
         self.dt_s, steps, _ = choose_time_step(model, probe)
         small = relaxation_is_small(probe, self.dt_s)
-        self.cfg = {ax: StepperConfig(self.dt_s, steps, link_axis=ax, small_relaxation=small, effects=spec.effects)
-                    for ax in (0, 1)}
+        self.time_step = lambda dtype: time_step(model.rig.sample_rate_hz, self.dt_s, steps, small, dtype)
+        self.cfg = {ax: StepperConfig(link_axis=ax, effects=spec.effects) for ax in (0, 1)}
         self.mesh = variant_mesh()
         fs = model.rig.sample_rate_hz
         self.samples = int(round(data.duration_s * fs))
@@ -206,14 +205,14 @@ class RailSimulator:
 
     def _accel(self, p: ModelParams, n: int, dtype):
         """Tracked-link acceleration (samples, n) of n variants from rest."""
+        ts = self.time_step(dtype)
         if n < DEFAULT_CHUNK:
             p = jax.tree_util.tree_map(lambda x: x[:, None], p)  # broadcast against (variants, segments)
-            return simulate_records(self.model, self.cfg[1], p, n, self.samples, dtype)["accel_m_s2"]
+            return simulate_records(self.model, self.cfg[1], ts, p, n, self.samples, dtype)["accel_m_s2"]
         chunk, chunks = chunk_layout(n, DEFAULT_CHUNK, self.mesh.size)
-        sections = logger_filter(self.model.rig.sample_rate_hz, self.dt_s).shape[0]
-        state = initial_chunks(self.model, chunk, chunks, sections, dtype)
+        state = initial_chunks(self.model, chunk, chunks, ts.sos.shape[0], dtype)
         _, rec = chunked_advance(self.model, self.cfg[0], self.samples - 1, self.mesh)(
-            to_chunks(p, chunk, chunks, dtype), state, 0)
+            ts, to_chunks(p, chunk, chunks, dtype), state, 0)
         accel = jnp.moveaxis(rec["accel_m_s2"], 1, 0).reshape(self.samples - 1, -1)[:, :n]
         return jnp.concatenate([jnp.zeros((1, n), dtype), accel])  # sample 0: at rest
 

@@ -134,7 +134,7 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     from .engine import chunk_layout, chunked_advance, initial_chunks, platform_chunk, to_chunks, variant_mesh
     from .sensor import logger_filter
     from .simulate import broadcast_params
-    from .stepper import StepperConfig, advance, initial_state, relaxation_is_small
+    from .stepper import StepperConfig, advance, initial_state, relaxation_is_small, time_step
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     n = model.segments
@@ -149,12 +149,12 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
         state = {"args": args}
 
         def call(k):
-            p_, s_, k0 = state["args"]
+            ts, p_, s_, k0 = state["args"]
             for _ in range(k):
-                s_, _out = compiled(p_, s_, k0)
+                s_, _out = compiled(ts, p_, s_, k0)
                 k0 = k0 + blocks
             jax.block_until_ready(s_)
-            state["args"] = (p_, s_, k0)
+            state["args"] = (ts, p_, s_, k0)
 
         return Runner("jax", _timed(call), B * n * M * blocks, compile_s, label)
 
@@ -162,17 +162,16 @@ def _jax_runners(model, p, h, M, B, dtype_name) -> list[Runner]:
     mesh = variant_mesh()
     ndev = len(mesh.devices.ravel())
     chunk, chunks = chunk_layout(B, platform_chunk(B, ndev), ndev)
-    small = relaxation_is_small(p, h)  # as simulate, ensemble and the fits run it
-    cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=small)
+    ts = time_step(model.rig.sample_rate_hz, h, M, relaxation_is_small(p, h), dtype)  # as simulate runs it
+    cfg = StepperConfig(link_axis=0)
     sharding = NamedSharding(mesh, PartitionSpec("variants"))
     pc = jax.device_put(to_chunks(p, chunk, chunks, dtype), sharding)
     sc = jax.device_put(initial_chunks(model, chunk, chunks, sections, dtype), sharding)
-    runners.append(runner(chunked_advance(model, cfg, blocks, mesh), (pc, sc, k0),
+    runners.append(runner(chunked_advance(model, cfg, blocks, mesh), (ts, pc, sc, k0),
                           f"chunked_advance ({chunks}x{chunk} on {ndev} devices)"))
     if B == 1:
-        cfg1 = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=1, small_relaxation=small)
-        fn1 = jax.jit(lambda p_, s_, k: advance(model, cfg1, p_, s_, k, blocks))
-        runners.append(runner(fn1, (broadcast_params(p, 1, dtype, 1), initial_state(model, 1, sections, dtype, 1),
+        fn1 = jax.jit(lambda ts_, p_, s_, k: advance(model, StepperConfig(link_axis=1), ts_, p_, s_, k, blocks))
+        runners.append(runner(fn1, (ts, broadcast_params(p, 1, dtype, 1), initial_state(model, 1, sections, dtype, 1),
                                     k0), "advance (link_axis=1, one device)"))
     return runners
 

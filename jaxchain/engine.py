@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .model import ChainModel
 from .params import ModelParams
-from .stepper import ChainState, StepperConfig, advance, initial_state
+from .stepper import ChainState, StepperConfig, TimeStep, advance, initial_state
 
 try:  # jax ≥ 0.7 exports shard_map at the top level
     from jax import shard_map as _shard_map
@@ -79,16 +79,18 @@ def initial_chunks(model: ChainModel, chunk: int, chunks: int, sections: int, dt
 
 @functools.lru_cache(maxsize=64)
 def chunked_advance(model: ChainModel, cfg: StepperConfig, blocks: int, mesh: Mesh):
-    """A jitted fn(p_chunks, state_chunks, first_sample) → (state_chunks, outputs).
+    """A jitted fn(time_step, p_chunks, state_chunks, first_sample) → (state_chunks, outputs).
 
-    Outputs have leaves of shape (chunks, blocks, chunk) (fields: (chunks, frames, n, chunk)).
+    The :class:`~jaxchain.stepper.TimeStep` is an argument (replicated on every device), so a new step
+    reuses the compiled code. Outputs have leaves of shape (chunks, blocks, chunk) (fields:
+    (chunks, frames, n, chunk)).
     """
     assert cfg.link_axis == 0
 
-    def local(p, st, k0):
-        return jax.lax.map(lambda a: advance(model, cfg, a[0], a[1], k0, blocks), (p, st))
+    def local(ts: TimeStep, p, st, k0):
+        return jax.lax.map(lambda a: advance(model, cfg, ts, a[0], a[1], k0, blocks), (p, st))
 
-    spec = PartitionSpec("variants")
-    fn = _shard_map(local, mesh=mesh, in_specs=(spec, spec, PartitionSpec()), out_specs=spec)
+    spec, replicated = PartitionSpec("variants"), PartitionSpec()
+    fn = _shard_map(local, mesh=mesh, in_specs=(replicated, spec, spec, replicated), out_specs=spec)
     sharding = NamedSharding(mesh, spec)
-    return jax.jit(fn, in_shardings=(sharding, sharding, None), out_shardings=sharding)
+    return jax.jit(fn, in_shardings=(None, sharding, sharding, None), out_shardings=sharding)

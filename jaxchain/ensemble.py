@@ -27,9 +27,8 @@ from .errors import InputError
 from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel
 from .params import DriveParams, FrictionParams, ModelParams, ParameterSet, RunConditions, ZenerParams, load_params
 from .rig import Rig, load_rig
-from .sensor import logger_filter
-from .simulate import CHUNK_S, choose_time_step
-from .stepper import StepperConfig, relaxation_is_small
+from .simulate import CHUNK_S, run_time_step
+from .stepper import StepperConfig
 
 VARIANT_COLUMNS = {
     "speed_m_s": "nominal conveying speed, m/s",
@@ -164,24 +163,25 @@ def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in
         dtype = jnp.float64 if float64 else jnp.float32
         leaves = jax.tree_util.tree_leaves(p)
         B = max(int(np.size(x)) for x in leaves)
-        h, M, _ = choose_time_step(model, p, dt_s)
+        ts, h, _ = run_time_step(model, p, dt_s, dtype)
         mesh = variant_mesh(devices)
         c, C = chunk_layout(B, chunk, mesh.devices.size)
-        cfg = StepperConfig(dt_s=h, steps_per_sample=M, link_axis=0, small_relaxation=relaxation_is_small(p, h))
+        cfg = StepperConfig(link_axis=0)
         fs = model.rig.sample_rate_hz
         samples = int(round(duration_s * fs))
         slice_samples = max(1, int(round(CHUNK_S * fs)))
         pc = to_chunks(p, c, C, dtype)
-        state = initial_chunks(model, c, C, logger_filter(fs, h).shape[0], dtype)
+        state = initial_chunks(model, c, C, ts.sos.shape[0], dtype)
         if any(d.process_index != jax.process_index() for d in mesh.devices.flat):  # several hosts
-            spread = NamedSharding(mesh, PartitionSpec("variants"))
+            spread, everywhere = NamedSharding(mesh, PartitionSpec("variants")), NamedSharding(mesh, PartitionSpec())
             pc, state = jax.tree_util.tree_map(lambda x: hosts.global_array(np.asarray(x), spread), (pc, state))
+            ts = jax.tree_util.tree_map(lambda x: hosts.global_array(np.asarray(x), everywhere), ts)
         step = chunked_advance(model, cfg, slice_samples, mesh)
         pieces: dict[str, list] = {}
         done = 1
         bar = tqdm(total=samples, initial=1, unit="sample", desc=f"ensemble of {B}", disable=not progress, leave=False)
         while done < samples:
-            state, out = step(pc, state, np.int32(done - 1))
+            state, out = step(ts, pc, state, np.int32(done - 1))
             for k, v in out.items():
                 pieces.setdefault(k, []).append(hosts.to_host(v))  # (C, slice, c)
             done += slice_samples

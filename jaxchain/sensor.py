@@ -22,11 +22,11 @@ def logger_filter(sample_rate_hz: float, step_s: float) -> np.ndarray:
     return signal.butter(FILTER_ORDER, corner, btype="low", fs=1.0 / step_s, output="sos")
 
 
-def filter_step(sos: np.ndarray, state, x):
+def filter_step(sos, state, x):
     """One sample through the cascade.
 
     Args:
-        sos: sections, shape (S, 6), [b0 b1 b2 a0 a1 a2] with a0 = 1.
+        sos: sections, shape (S, 6), [b0 b1 b2 a0 a1 a2] with a0 = 1 (an array: traced values are fine).
         state: delay states, shape (S, 2, B).
         x: input sample, shape (B,).
 
@@ -35,7 +35,7 @@ def filter_step(sos: np.ndarray, state, x):
     """
     new = []
     for k in range(sos.shape[0]):
-        b0, b1, b2, _, a1, a2 = (float(c) for c in sos[k])
+        b0, b1, b2, _, a1, a2 = (sos[k, i] for i in range(6))
         z1, z2 = state[k, 0], state[k, 1]
         y = b0 * x + z1
         new.append(jnp.stack([b1 * x - a1 * y + z2, b2 * x - a2 * y]))

@@ -24,8 +24,7 @@ from .linear import STEP_SAFETY, highest_angular_frequency
 from .model import ChainModel, build_model
 from .params import ModelParams, ParameterSet, load_params
 from .rig import Rig, Run, load_rig
-from .sensor import logger_filter
-from .stepper import StepperConfig, advance, energies, initial_state, record, relaxation_is_small
+from .stepper import StepperConfig, TimeStep, advance, energies, initial_state, record, relaxation_is_small, time_step
 
 CHUNK_S = 2.0
 """Simulated time per compiled chunk, s."""
@@ -114,14 +113,20 @@ def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = Non
     return period / steps, steps, limit
 
 
+def run_time_step(model: ChainModel, p: ModelParams, dt_s: float | None, dtype) -> tuple[TimeStep, float, float]:
+    """(the :class:`TimeStep` of :func:`choose_time_step` for parameters ``p``, its step in s, the limit in s)."""
+    h, M, limit = choose_time_step(model, p, dt_s)
+    return time_step(model.rig.sample_rate_hz, h, M, relaxation_is_small(p, h), dtype), h, limit
+
+
 @functools.lru_cache(maxsize=64)
 def _compiled_advance(model: ChainModel, cfg: StepperConfig, blocks: int):
-    return jax.jit(lambda p, st, k0: advance(model, cfg, p, st, k0, blocks))
+    return jax.jit(lambda ts, p, st, k0: advance(model, cfg, ts, p, st, k0, blocks))
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled_record(model: ChainModel, h: float, energy: bool, link_axis: int, effects: frozenset[str] = frozenset()):
-    def fn(p, st):
+def _compiled_record(model: ChainModel, energy: bool, link_axis: int, effects: frozenset[str] = frozenset()):
+    def fn(h, p, st):
         out = record(model, p, st, h, link_axis, effects)
         if energy:
             out.update(energies(model, p, st, h, link_axis))
@@ -172,26 +177,25 @@ def run_model(model: ChainModel, p: ModelParams, duration_s: float, *, dt_s: flo
 def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, check_finite, effects):
     dtype = jnp.float64 if float64 else jnp.float32
     B = batch_size(p)
-    h, M, limit = choose_time_step(model, p, dt_s)
+    ts, h, limit = run_time_step(model, p, dt_s, dtype)
     fs = model.rig.sample_rate_hz
     samples = int(round(duration_s * fs))
     chunk = max(1, int(round(CHUNK_S * fs)))
     if field_every:
         chunk = max(field_every, chunk // field_every * field_every)
     ax = 1 if B < SMALL_BATCH else 0
-    cfg = StepperConfig(dt_s=h, steps_per_sample=M, field_every=field_every, energy=energy,
-                        link_axis=ax, small_relaxation=relaxation_is_small(p, h), effects=effects)
+    cfg = StepperConfig(field_every=field_every, energy=energy, link_axis=ax, effects=effects)
     pb = broadcast_params(p, B, dtype, ax)
-    sections = logger_filter(fs, h).shape[0]
-    state = initial_state(model, B, sections, dtype, ax)
-    first = _compiled_record(model, h, False, ax, effects)(pb, state)
+    state = initial_state(model, B, ts.sos.shape[0], dtype, ax)
+    first = _compiled_record(model, False, ax, effects)(ts.dt_s, pb, state)
     pieces = {k: [np.asarray(v)[None]] for k, v in first.items()}
     done = 1
-    show = progress if progress is not None else samples * M * model.segments * B > 2e8
-    bar = tqdm(total=samples, initial=1, unit="sample", desc="simulate", disable=not show, leave=False)
+    show = progress if progress is not None else samples / fs / h * model.segments * B > 2e8
+    bar = tqdm(total=samples, initial=1, unit="sample", desc=f"simulate (dt {h:.3g} s)", disable=not show,
+               leave=False)
     step = _compiled_advance(model, cfg, chunk)
     while done < samples:
-        state, out = step(pb, state, jnp.asarray(done - 1, jnp.int32))
+        state, out = step(ts, pb, state, jnp.asarray(done - 1, jnp.int32))
         for k, v in out.items():
             pieces.setdefault(k, []).append(np.asarray(v))
         done += chunk
@@ -218,7 +222,7 @@ def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, che
                   "force_N": as_nb(out["force_N"][:frames]), "speed_m_s": as_nb(out["speed_field_m_s"][:frames])}
     en = None
     if energy:
-        fin = _compiled_record(model, h, True, ax, effects)(pb, state)
+        fin = _compiled_record(model, True, ax, effects)(ts.dt_s, pb, state)
         w = np.asarray(state.work)
         en = {"drive_work_J": w[0], "friction_work_J": w[1], "damper_loss_J": w[2],
               "kinetic_J": np.asarray(fin["kinetic_J"]), "elastic_J": np.asarray(fin["elastic_J"]),

@@ -47,17 +47,20 @@ from .sensor import filter_step, logger_filter
 
 @dataclasses.dataclass(frozen=True)
 class StepperConfig:
-    """Static settings of one simulation (they fix the shape of the computation).
+    """Static settings of one simulation (they fix the shape of the computation, not its values).
+
+    The time step is not among them: it comes as a :class:`TimeStep` of traced values, so a
+    new parameter value, which may need another step, never recompiles.
 
     Attributes:
-        dt_s: integration step, s.
-        steps_per_sample: integration steps per sensor sample.
         field_every: record the full force/speed fields every this many samples (0: never).
         energy: accumulate the work of drive, friction and dampers (diagnostics).
-        small_relaxation: h·k2/d2 < material.SERIES_LIMIT for every variant (the Zener
-            update may use its series alone; see :func:`relaxation_is_small`).
         checkpoint_samples: recompute each sample's steps in reverse-mode autodiff
             (``jax.checkpoint``) instead of storing them: memory per sample, not per step.
+        step_bound: 0: a sample's steps run as a loop of the TimeStep's traced count (a
+            while loop: forward-mode autodiff, which every fit uses, but not reverse mode);
+            n > 0: as a scan of n steps, those beyond the TimeStep's count masked off
+            (reverse mode needs a static count; n must be ≥ the count).
         link_axis: axis of the links in the state arrays: 0 for (segments, variants),
             fastest for many variants (the per-link work vectorises across them);
             1 for (variants, segments), fastest for a few.
@@ -65,17 +68,43 @@ class StepperConfig:
             empty: the base model.
     """
 
-    dt_s: float
-    steps_per_sample: int
     field_every: int = 0
     energy: bool = False
     link_axis: int = 0
-    small_relaxation: bool = False
     checkpoint_samples: bool = False
+    step_bound: int = 0
     effects: frozenset[str] = frozenset()
 
     def __post_init__(self):
         object.__setattr__(self, "effects", check_effects(self.effects))
+
+
+class TimeStep(NamedTuple):
+    """The integration step of a run, as values of the compiled code (arguments, not constants).
+
+    dt_s: step h, s, scalar; steps_per_sample: steps per sensor sample, int32 scalar;
+    small_relaxation: h·k2/d2 < material.SERIES_LIMIT for every variant, bool scalar (the
+    Zener update takes its series alone; see :func:`relaxation_is_small`); sos: the logger
+    filter at the step rate 1/h, (sections, 6).
+    """
+
+    dt_s: jax.Array
+    steps_per_sample: jax.Array
+    small_relaxation: jax.Array
+    sos: jax.Array
+
+
+def time_step(sample_rate_hz: float, dt_s: float, steps_per_sample: int, small_relaxation: bool,
+              dtype) -> TimeStep:
+    """A :class:`TimeStep` of the given values (h and the filter in ``dtype``)."""
+    return TimeStep(jnp.asarray(dt_s, dtype), jnp.asarray(steps_per_sample, jnp.int32),
+                    jnp.asarray(small_relaxation, bool), jnp.asarray(logger_filter(sample_rate_hz, dt_s), dtype))
+
+
+DRIVE_BLOCK = 8
+"""Steps whose drive terms are computed at once, vectorised and apart from the per-link work (computed in
+the step, XLA fuses them into the per-link kernel and evaluates the polygon's sine for every link; a block
+of 8 amortises their small kernels as well as the whole sample did when the step count was static)."""
 
 
 class ChainState(NamedTuple):
@@ -172,8 +201,8 @@ def variant_constants(model: ChainModel, p: ModelParams) -> VariantTerms:
                         K * p.drive.k_D_N_per_m, K * p.drive.c_D_Ns_per_m)
 
 
-def drive_terms(model: ChainModel, p: ModelParams, t, h: float, effects: frozenset[str] = frozenset()) -> DriveTerms:
-    """The drive's per-variant terms at times t (s; any shape broadcasting against the leaves)."""
+def drive_terms(model: ChainModel, p: ModelParams, t, h, effects: frozenset[str] = frozenset()) -> DriveTerms:
+    """The drive's per-variant terms at times t (s; any shape broadcasting against the leaves), step h (s)."""
     run = p.run
     offset, v_c = polygon_motion(t, run.speed_m_s, model.rig.pitch_m, run.teeth)
     extra_offset, extra_speed = drive_motion(effects, p.effects, t, run.speed_m_s, model.rig.pitch_m, run.teeth)
@@ -224,10 +253,13 @@ def segment_loads(model: ChainModel, p: ModelParams, c: VariantTerms, d: DriveTe
     return _Loads(mass, total, friction_damping + c_drive, friction, friction_damping, drive, c_drive)
 
 
-def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelParams, c: VariantTerms,
-               d: DriveTerms, state: ChainState) -> ChainState:
-    """Advance B variants by one step of cfg.dt_s; ``d``: the drive terms at the step's start."""
-    h = cfg.dt_s
+def chain_step(model: ChainModel, cfg: StepperConfig, ts: TimeStep, p: ModelParams, c: VariantTerms,
+               d: DriveTerms, state: ChainState, small_relaxation: bool = False) -> ChainState:
+    """Advance B variants by one step of ts.dt_s; ``d``: the drive terms at the step's start.
+
+    ``small_relaxation`` (static): the Zener update takes its series φ alone (ts.small_relaxation holds).
+    """
+    h = ts.dt_s
     ax = cfg.link_axis
     loads = segment_loads(model, p, c, d, state.u, state.v, state.force, ax, cfg.effects)
     dv = h * loads.force / (loads.mass + h * loads.damping)
@@ -241,13 +273,13 @@ def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelP
     if "maxwell2" in cfg.effects:  # the element force is the Zener solid's plus the second arm's
         arm2 = maxwell_arm_step(state.arm2, state.strain, strain_new, h, fx.maxwell2_k_N_per_m,
                                 fx.maxwell2_d_Ns_per_m)
-        force_new = zener_step(state.force - state.arm2, state.strain, strain_new, h, mat, cfg.small_relaxation,
+        force_new = zener_step(state.force - state.arm2, state.strain, strain_new, h, mat, small_relaxation,
                                k1_extra) + arm2
     else:
         arm2 = state.arm2
-        force_new = zener_step(state.force, state.strain, strain_new, h, mat, cfg.small_relaxation, k1_extra)
+        force_new = zener_step(state.force, state.strain, strain_new, h, mat, small_relaxation, k1_extra)
     tr = model.tracked
-    filt, accel = filter_step(sos, state.filt, jnp.take(dv, tr, axis=ax) / h)
+    filt, accel = filter_step(ts.sos, state.filt, jnp.take(dv, tr, axis=ax) / h)
     work = state.work
     if cfg.energy:
         v_mid = state.v + 0.5 * dv
@@ -261,13 +293,13 @@ def chain_step(model: ChainModel, cfg: StepperConfig, sos: np.ndarray, p: ModelP
                       state.first_bad, state.bad_link, work, arm2)
 
 
-def _state_time(state: ChainState, h: float):
+def _state_time(state: ChainState, h):
     return state.step.astype(state.u.dtype) * h
 
 
-def record(model: ChainModel, p: ModelParams, state: ChainState, h: float, link_axis: int = 0,
+def record(model: ChainModel, p: ModelParams, state: ChainState, h, link_axis: int = 0,
            effects: frozenset[str] = frozenset()) -> dict[str, jax.Array]:
-    """Sensor-rate outputs of a state, each shape (B,)."""
+    """Sensor-rate outputs of a state, each shape (B,); h: the step, s (a float or a traced scalar)."""
     t = _state_time(state, h)
     ax = link_axis
     loads = segment_loads(model, p, variant_constants(model, p), drive_terms(model, p, t, h, effects), state.u,
@@ -303,7 +335,7 @@ def _check_finite(state: ChainState, sample, link_axis: int) -> ChainState:
     return state._replace(first_bad=first, bad_link=link)
 
 
-def energies(model: ChainModel, p: ModelParams, state: ChainState, h: float,
+def energies(model: ChainModel, p: ModelParams, state: ChainState, h,
              link_axis: int = 0) -> dict[str, jax.Array]:
     """Kinetic and elastic energy of a state, J, each (B,) (elastic: exact for p4 = p5 = 0)."""
     t = _state_time(state, h)
@@ -317,11 +349,12 @@ def energies(model: ChainModel, p: ModelParams, state: ChainState, h: float,
     return {"kinetic_J": jnp.sum(kinetic, axis=link_axis), "elastic_J": jnp.sum(elastic, axis=link_axis)}
 
 
-def advance(model: ChainModel, cfg: StepperConfig, p: ModelParams, state: ChainState,
+def advance(model: ChainModel, cfg: StepperConfig, ts: TimeStep, p: ModelParams, state: ChainState,
             first_sample, blocks: int) -> tuple[ChainState, dict[str, jax.Array]]:
-    """Advance by ``blocks`` sensor samples; traceable and jit-able in ``p`` and ``state``.
+    """Advance by ``blocks`` sensor samples; traceable and jit-able in ``ts``, ``p`` and ``state``.
 
     Args:
+        ts: the time step (traced values: a new step reuses the compiled code).
         p: parameters with leaves of shape (B,) or scalars.
         state: the state at sample ``first_sample`` (a traced int is fine).
         blocks: samples to add (a multiple of cfg.field_every when fields are on).
@@ -330,49 +363,70 @@ def advance(model: ChainModel, cfg: StepperConfig, p: ModelParams, state: ChainS
         (state, outputs): the :func:`record` channels, each (blocks, B); with
         fields, 'force_N' and 'speed_field_m_s' of shape (blocks/field_every, n, B).
     """
-    sos = logger_filter(model.rig.sample_rate_hz, cfg.dt_s)
-    h, M = cfg.dt_s, cfg.steps_per_sample
+    h, M = ts.dt_s, ts.steps_per_sample
     c = variant_constants(model, p)
     leaf_ndim = max(jnp.ndim(x) for x in jax.tree_util.tree_leaves(p))
 
-    def one_step(st, d):
-        return chain_step(model, cfg, sos, p, c, d, st), None
+    def drive_at(step):  # the drive terms at the start of step(s) ``step``, shaped (...,) + the leaves'
+        t = step.astype(state.u.dtype) * h
+        return drive_terms(model, p, jnp.reshape(t, jnp.shape(t) + (1,) * leaf_ndim), h, cfg.effects)
 
-    def one_sample(st, k):
-        # the drive terms of the sample's M steps at once: a scan input, not fused into the per-link work
-        t = (st.step + jnp.arange(M, dtype=st.step.dtype)).astype(st.u.dtype) * h
-        d = drive_terms(model, p, jnp.reshape(t, (M,) + (1,) * leaf_ndim), h, cfg.effects)
-        st, _ = jax.lax.scan(one_step, st, d)
-        st = _check_finite(st, k + 1, cfg.link_axis)
-        return st, record(model, p, st, h, cfg.link_axis, cfg.effects)
+    def sample_steps(st, small):
+        if not cfg.step_bound:  # while loops of the traced count, the drive terms a block of steps at once
+            def block(j, s):  # the sample's steps j·D … min(M, (j + 1)·D) − 1
+                d = drive_at(s.step + jnp.arange(DRIVE_BLOCK, dtype=s.step.dtype))
 
-    if cfg.checkpoint_samples:
-        one_sample = jax.checkpoint(one_sample)
-    samples = jnp.asarray(first_sample, jnp.int32) + jnp.arange(blocks, dtype=jnp.int32)
-    if not cfg.field_every:
-        return jax.lax.scan(one_sample, state, samples)
+                def one_step(i, s):
+                    return chain_step(model, cfg, ts, p, c, jax.tree_util.tree_map(lambda x: x[i], d), s, small)
 
-    def one_frame(st, ks):
-        st, rec = jax.lax.scan(one_sample, st, ks)
-        return st, (rec, st.force, st.v)
+                return jax.lax.fori_loop(0, jnp.minimum(DRIVE_BLOCK, M - j * DRIVE_BLOCK), one_step, s)
 
-    state, (recs, forces, speeds) = jax.lax.scan(one_frame, state, samples.reshape(-1, cfg.field_every))
-    recs = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
-    return state, {**recs, "force_N": forces, "speed_field_m_s": speeds}
+            return jax.lax.fori_loop(0, -(-M // DRIVE_BLOCK), block, st)
+
+        def masked_step(s, x):  # a static count for reverse mode: steps beyond the sample's count change nothing
+            i, d = x
+            new = chain_step(model, cfg, ts, p, c, d, s, small)
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(i < ts.steps_per_sample, a, b), new, s), None
+
+        # the drive terms of the bound's steps at once: a scan input, not fused into the per-link work
+        i = jnp.arange(cfg.step_bound, dtype=st.step.dtype)
+        return jax.lax.scan(masked_step, st, (i, drive_at(st.step + i)))[0]
+
+    def run(small, st):
+        def one_sample(st, k):
+            st = _check_finite(sample_steps(st, small), k + 1, cfg.link_axis)
+            return st, record(model, p, st, h, cfg.link_axis, cfg.effects)
+
+        if cfg.checkpoint_samples:
+            one_sample = jax.checkpoint(one_sample)
+        samples = jnp.asarray(first_sample, jnp.int32) + jnp.arange(blocks, dtype=jnp.int32)
+        if not cfg.field_every:
+            return jax.lax.scan(one_sample, st, samples)
+
+        def one_frame(st, ks):
+            st, rec = jax.lax.scan(one_sample, st, ks)
+            return st, (rec, st.force, st.v)
+
+        st, (recs, forces, speeds) = jax.lax.scan(one_frame, st, samples.reshape(-1, cfg.field_every))
+        recs = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
+        return st, {**recs, "force_N": forces, "speed_field_m_s": speeds}
+
+    # the series φ where h·k2/d2 is small (every real chain), the exact ones else: one branch per call
+    return jax.lax.cond(ts.small_relaxation, lambda st: run(True, st), lambda st: run(False, st), state)
 
 
-def simulate_records(model: ChainModel, cfg: StepperConfig, p: ModelParams, batch: int, samples: int,
-                     dtype) -> dict[str, jax.Array]:
+def simulate_records(model: ChainModel, cfg: StepperConfig, ts: TimeStep, p: ModelParams, batch: int,
+                     samples: int, dtype) -> dict[str, jax.Array]:
     """All sensor-rate channels of B variants from rest, one traceable scan (for gradients).
 
     Args:
+        ts: the time step; for reverse-mode autodiff give cfg.step_bound ≥ ts.steps_per_sample.
         p: leaves shaped (B,) for link_axis 0, (B, 1) for link_axis 1.
 
     Returns:
         the :func:`record` channels, each (samples, B), the first at t = 0.
     """
-    sos = logger_filter(model.rig.sample_rate_hz, cfg.dt_s)
-    state = initial_state(model, batch, sos.shape[0], dtype, cfg.link_axis)
-    first = record(model, p, state, cfg.dt_s, cfg.link_axis, cfg.effects)
-    _, rec = advance(model, cfg, p, state, 0, samples - 1)
+    state = initial_state(model, batch, ts.sos.shape[0], dtype, cfg.link_axis)
+    first = record(model, p, state, ts.dt_s, cfg.link_axis, cfg.effects)
+    _, rec = advance(model, cfg, ts, p, state, 0, samples - 1)
     return {k: jnp.concatenate([first[k][None], rec[k]]) for k in rec}

@@ -9,7 +9,7 @@ import numpy as np
 from jaxchain import build_model, load_params, load_rig
 from jaxchain.params import FrictionParams
 from jaxchain.simulate import choose_time_step
-from jaxchain.stepper import StepperConfig, simulate_records
+from jaxchain.stepper import StepperConfig, simulate_records, time_step
 
 
 def test_forward_reverse_and_finite_differences_agree():
@@ -22,8 +22,11 @@ def test_forward_reverse_and_finite_differences_agree():
         def loss(theta, checkpoint=False):
             p = dataclasses.replace(base, friction=FrictionParams(theta[0], theta[1], theta[2]))
             p = jax.tree_util.tree_map(lambda x: jnp.reshape(jnp.asarray(x, jnp.float64), (1, 1)), p)
-            cfg = StepperConfig(h, M, link_axis=1, small_relaxation=True, checkpoint_samples=checkpoint)
-            rec = simulate_records(model, cfg, p, 1, samples, jnp.float64)
+            # reverse mode: a static count of steps per sample (a bound above M, the extra steps masked off);
+            # forward mode and the primal: the traced count, as the fits run it
+            cfg = StepperConfig(link_axis=1, checkpoint_samples=checkpoint, step_bound=M + 3 if checkpoint else 0)
+            ts = time_step(model.rig.sample_rate_hz, h, M, True, jnp.float64)
+            rec = simulate_records(model, cfg, ts, p, 1, samples, jnp.float64)
             return jnp.mean(rec["speed_m_s"][300:] ** 2) + 1e-4 * jnp.mean(rec["inlet_force_N"][300:])
 
         theta = jnp.array([0.18, 0.25, 2e-4])
