@@ -179,7 +179,8 @@ def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in
         step = chunked_advance(model, cfg, slice_samples, mesh)
         pieces: dict[str, list] = {}
         done = 1
-        bar = tqdm(total=samples, initial=1, unit="sample", desc=f"ensemble of {B}", disable=not progress, leave=False)
+        bar = tqdm(total=samples, initial=1, unit="sample", desc=f"ensemble of {B} (dt {h:.3g} s)",
+                   disable=not progress, leave=False)
         while done < samples:
             state, out = step(ts, pc, state, np.int32(done - 1))
             for k, v in out.items():

@@ -79,10 +79,9 @@ def _cached_model(rig: Rig, segment_links: int) -> ChainModel:
 def step_ladder(needed: float) -> int:
     """The smallest step count per sample ≥ ``needed`` on a fixed ladder: 1 … 8, then m·2^e (m = 4 … 7).
 
-    The step follows from the parameter values only through this rung, so new values
-    (a fit's next stiffness, a sweep's next chunk) reuse the compiled step unless the
-    chain's highest eigenfrequency moves to another rung; a rung costs at most 25 % more
-    steps than the fewest stable ones.
+    A rung costs at most 25 % more steps than the fewest stable ones.  Compiled code no longer
+    depends on it (the step is a traced value, :class:`jaxchain.stepper.TimeStep`); it stays so
+    that the runs, fits and their regression fixtures keep their results.
     """
     n = max(1, math.ceil(needed - 1e-9))
     if n <= 8:

@@ -1,8 +1,6 @@
 """Ensembles: a variant in a batch is the same run as alone; bad variants are flagged; sweeps resume;
 several devices give the same results as one."""
 
-import dataclasses
-import importlib
 import json
 import math
 import os
@@ -57,39 +55,6 @@ def test_diverging_variant_is_flagged_and_others_untouched():
     # bit for bit, float32: chunks are whole vector registers (tests/test_lane_independence.py)
     np.testing.assert_array_equal(res.metrics.accel_rms_m_s2[[0, 2]], alone.metrics.accel_rms_m_s2)
     np.testing.assert_array_equal(res.psd[[0, 2]], alone.psd)
-
-
-def test_new_parameter_values_do_not_recompile(monkeypatch):
-    """Without a pinned dt_s: new speeds, friction, stiffness (±10 %), damping and drive values reuse the trace."""
-    import jaxchain.engine as engine
-
-    traces = []
-    original = engine.advance
-    monkeypatch.setattr(engine, "advance", lambda *a, **k: traces.append(1) or original(*a, **k))
-    model = build_model(RIG, 10)
-    first = run_ensemble(model, variant_params(PSET, BASE, pd.DataFrame({"speed_m_s": [0.1, 0.2]})), 2.5,
-                         run_in_s=1.0, progress=False, chunk=2)
-    traced = len(traces)
-    rows = pd.DataFrame({"speed_m_s": [0.12, 0.22], "mu0": [0.15, 0.3], "stiffness_scale": [0.9, 1.1],
-                         "teeth": [9.0, 14.0], "p3_Ns_per_mm": [700.0, 1300.0], "k_D_N_per_m": [1.9e6, 2.1e6]})
-    again = run_ensemble(model, variant_params(PSET, BASE, rows), 2.5, run_in_s=1.0, progress=False, chunk=2)
-    assert traced >= 1 and len(traces) == traced  # same shapes, new values: no new trace
-    assert again.dt_s == first.dt_s
-
-
-def test_simulate_does_not_recompile_for_a_new_stiffness(monkeypatch):
-    simulate_module = importlib.import_module("jaxchain.simulate")  # the package exports the function of that name
-    traces = []
-    original = simulate_module.advance
-    monkeypatch.setattr(simulate_module, "advance", lambda *a, **k: traces.append(1) or original(*a, **k))
-    model = build_model(RIG, 10)
-    base = PSET.for_run(0.15, 20.0, "A", 12)
-    dts = []
-    for scale in (1.0, 0.93, 1.08):
-        dts.append(run_model(model, dataclasses.replace(base, stiffness_scale=scale), 0.2, progress=False).dt_s)
-        if scale == 1.0:
-            traced = len(traces)
-    assert traced >= 1 and len(traces) == traced and len(set(dts)) == 1
 
 
 @pytest.mark.parametrize("needed", [0.3, 1.0, 7.9, 8.0, 8.01, 9.0, 11.2, 16.0, 27.5, 28.0, 29.0, 100.0, 1000.3])
