@@ -77,7 +77,7 @@ def step_costs(dtype_name: str) -> dict:
     small = relaxation_is_small(p, h)
     ts = time_step(model.rig.sample_rate_hz, h, M, small, dtype)
     pb = broadcast_params(p, B, dtype)
-    st = initial_state(model, B, ts.sos.shape[0], dtype)
+    st = initial_state(model, B, ts.sections, dtype)
 
     def step(p_, s_):
         d = drive_terms(model, p_, s_.step.astype(dtype) * h, h)

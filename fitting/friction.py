@@ -210,7 +210,7 @@ class RailSimulator:
             p = jax.tree_util.tree_map(lambda x: x[:, None], p)  # broadcast against (variants, segments)
             return simulate_records(self.model, self.cfg[1], ts, p, n, self.samples, dtype)["accel_m_s2"]
         chunk, chunks = chunk_layout(n, DEFAULT_CHUNK, self.mesh.size)
-        state = initial_chunks(self.model, chunk, chunks, ts.sos.shape[0], dtype)
+        state = initial_chunks(self.model, chunk, chunks, ts.sections, dtype)
         _, rec = chunked_advance(self.model, self.cfg[0], self.samples - 1, self.mesh)(
             ts, to_chunks(p, chunk, chunks, dtype), state, 0)
         accel = jnp.moveaxis(rec["accel_m_s2"], 1, 0).reshape(self.samples - 1, -1)[:, :n]

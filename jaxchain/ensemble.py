@@ -171,7 +171,7 @@ def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in
         samples = int(round(duration_s * fs))
         slice_samples = max(1, int(round(CHUNK_S * fs)))
         pc = to_chunks(p, c, C, dtype)
-        state = initial_chunks(model, c, C, ts.sos.shape[0], dtype)
+        state = initial_chunks(model, c, C, ts.sections, dtype)
         if any(d.process_index != jax.process_index() for d in mesh.devices.flat):  # several hosts
             spread, everywhere = NamedSharding(mesh, PartitionSpec("variants")), NamedSharding(mesh, PartitionSpec())
             pc, state = jax.tree_util.tree_map(lambda x: hosts.global_array(np.asarray(x), spread), (pc, state))

@@ -185,7 +185,7 @@ def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, che
     ax = 1 if B < SMALL_BATCH else 0
     cfg = StepperConfig(field_every=field_every, energy=energy, link_axis=ax, effects=effects)
     pb = broadcast_params(p, B, dtype, ax)
-    state = initial_state(model, B, ts.sos.shape[0], dtype, ax)
+    state = initial_state(model, B, ts.sections, dtype, ax)
     first = _compiled_record(model, False, ax, effects)(ts.dt_s, pb, state)
     pieces = {k: [np.asarray(v)[None]] for k, v in first.items()}
     done = 1

@@ -93,6 +93,11 @@ class TimeStep(NamedTuple):
     small_relaxation: jax.Array
     sos: jax.Array
 
+    @property
+    def sections(self) -> int:
+        """Sections of the logger filter (ChainState.filt has this many)."""
+        return self.sos.shape[0]
+
 
 def time_step(sample_rate_hz: float, dt_s: float, steps_per_sample: int, small_relaxation: bool,
               dtype) -> TimeStep:
@@ -426,7 +431,7 @@ def simulate_records(model: ChainModel, cfg: StepperConfig, ts: TimeStep, p: Mod
     Returns:
         the :func:`record` channels, each (samples, B), the first at t = 0.
     """
-    state = initial_state(model, batch, ts.sos.shape[0], dtype, cfg.link_axis)
+    state = initial_state(model, batch, ts.sections, dtype, cfg.link_axis)
     first = record(model, p, state, ts.dt_s, cfg.link_axis, cfg.effects)
     _, rec = advance(model, cfg, ts, p, state, 0, samples - 1)
     return {k: jnp.concatenate([first[k][None], rec[k]]) for k in rec}
