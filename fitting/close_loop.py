@@ -62,8 +62,8 @@ from .friction import (
     prepare_rail,
 )
 from .run_residuals import LineGroup, find_lines, group_lines, residual_db
-from .select import RUN_RULE, SelectionRule, best_accepted, bic
-from .spectra import spectral_residuals
+from .select import RUN_RULE, SelectionRule, best_accepted, bic, held_out_reasons, spectral_n_eff
+from .spectra import SEGMENT_S, spectral_residuals
 
 SIGNATURES = {name: effect.signature for name, effect in REGISTRY.items() if effect.in_catalog}
 """The residual signature that points to each catalog effect (:data:`jaxchain.effects.REGISTRY`)."""
@@ -83,6 +83,8 @@ class Candidate:
             derivative-free on band statistics (:func:`fitting.friction.grid_search`),
             from the first start over ±``span``.
         span: the grid search's full width per unknown.
+        fit_runs: the runs whose residual points to it (its evidence): it is fitted on those of them
+            the speed rule admits and judged on every other steady run (:func:`split_runs`).
     """
 
     name: str
@@ -93,6 +95,7 @@ class Candidate:
     score: float
     slow_runs: bool = False
     span: tuple[float, ...] = ()
+    fit_runs: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass
@@ -113,13 +116,14 @@ class CloseLoopConfig:
     fit_speed_from_m_s: float = 0.15
 
 
-def candidate_of(name: str, held: dict, evidence: str, score: float) -> Candidate:
+def candidate_of(name: str, held: dict, evidence: str, score: float, fit_runs=()) -> Candidate:
     """A candidate of a registered effect: its fitted parameters, starts and fit kind from
-    :data:`jaxchain.effects.REGISTRY`, ``held`` read off the residual."""
+    :data:`jaxchain.effects.REGISTRY`, ``held`` read off the residual, ``fit_runs`` its evidence."""
     e = REGISTRY[name]
     if set(held) != set(e.held):
         raise ValueError(f"{name} holds {list(e.held)} read off the residual, got {sorted(held)}")
-    return Candidate(name, e.fitted, held, np.array(e.starts, float), evidence, score, e.slow_runs, e.span)
+    return Candidate(name, e.fitted, held, np.array(e.starts, float), evidence, score, e.slow_runs, e.span,
+                     tuple(fit_runs))
 
 
 def _order_is_multiple(order: float, step: float, tolerance: float) -> bool:
@@ -151,29 +155,25 @@ def candidates_from_residual(groups: list[LineGroup], runs: dict, low_speed_exce
         score = g.strength_db * len(g.lines)
         tol = max(0.01, 1.5 * resolution_hz / g.frequency_hz)
         if g.family == "sprocket" and not all(_order_is_multiple(g.order, z, tol) for z in teeth):
-            offer(candidate_of("drive_ripple", {"ripple_ratio": g.order}, g.describe(), score))
+            offer(candidate_of("drive_ripple", {"ripple_ratio": g.order}, g.describe(), score, g.run_ids))
         elif g.family == "meshing":
             if _order_is_multiple(g.order, 1.0, tol):
                 continue  # the integer harmonics: judged together below
             for c in range(2, 9):
                 if _order_is_multiple(g.order, 1.0 / c, tol):
-                    offer(candidate_of("pitch_pattern", {"pitch_cavities": float(c)}, g.describe(), score))
+                    offer(candidate_of("pitch_pattern", {"pitch_cavities": float(c)}, g.describe(), score,
+                                       g.run_ids))
                     break
     raised = {rid: e for rid, e in harmonic_excess_db.items() if e > min_strength_db / 2}
     if len(raised) >= 2:
         evidence = ("the integer meshing harmonics stand above the model (median over 2·f_z, 3·f_z, …): "
                     + ", ".join(f"{r} +{e:.1f} dB" for r, e in raised.items()))
-        offer(candidate_of("meshing_impact", {}, evidence, sum(raised.values()) * 3))
+        offer(candidate_of("meshing_impact", {}, evidence, sum(raised.values()) * 3, tuple(raised)))
     slow = {rid: e for rid, e in low_speed_excess_db.items() if e > 3.0}
     if len(slow) >= 2:
         evidence = "slow runs above the model, broadband: " + ", ".join(f"{r} +{e:.1f} dB" for r, e in slow.items())
-        offer(candidate_of("stribeck", {}, evidence, sum(slow.values()) * 3))
+        offer(candidate_of("stribeck", {}, evidence, sum(slow.values()) * 3, tuple(slow)))
     return sorted(out.values(), key=lambda c: -c.score)
-
-
-def spectral_bic(rss: float, n_bins: int, k: int) -> float:
-    """:func:`fitting.select.bic` with n_eff = n_bins/2 (see the module docstring)."""
-    return bic(rss, max(n_bins / 2.0, 1.0), k)
 
 
 @dataclasses.dataclass
@@ -198,11 +198,6 @@ def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, theta: n
     sim = RailSimulator(model, data, spec, theta)
     psd = np.asarray(sim.psd(jnp.asarray(theta, jnp.float32)))[0]
     return psd, sim.errors_db(psd)
-
-
-def _rss(data: RailRuns, psd: np.ndarray) -> tuple[float, int]:
-    r = np.asarray(spectral_residuals(jnp.asarray(psd), data.db, data.noise, data.weights))
-    return float(np.sum(r**2)), int(np.sum(data.weights > 0))
 
 
 def _lines(model_rig, data: RailRuns, psd: np.ndarray, band, strength_db: float) -> list[LineGroup]:
@@ -365,7 +360,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             if any(d["name"] == cand.name for d in decisions[rnd["first"]:]):
                 continue  # decided before an interruption
             log(f"phase 4: candidate {cand.name} — {cand.evidence}")
-            decisions.append(_try_candidate(model, data, steady, current, cand, cfg, state, len(decisions), progress))
+            decisions.append(judge_candidate(model, data, steady, current, {r: evals[r][0] for r in steady}, cand,
+                                             cfg, state, len(decisions), progress))
             state["decisions"] = decisions
         # keep only the best accepted effect of this round; the others are tried again from the extended model
         this_round = decisions[rnd["first"]:]
@@ -419,7 +415,7 @@ def _candidate_json(c: Candidate) -> dict:
 
 def _candidate_from_json(doc: dict) -> Candidate:
     return Candidate(**(doc | {"unknowns": tuple(doc["unknowns"]), "starts": np.asarray(doc["starts"], float),
-                               "span": tuple(doc["span"])}))
+                               "span": tuple(doc["span"]), "fit_runs": tuple(doc.get("fit_runs", ()))}))
 
 
 def _record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
@@ -445,53 +441,157 @@ def _effect_fields(effects) -> list[str]:
     return [f for e in sorted(effects) for f in EFFECT_FIELDS[e]]
 
 
-def _try_candidate(model, data, steady, current: _RunModel, cand: Candidate, cfg: CloseLoopConfig,
-                   state: ResumeState, number: int, progress) -> dict:
-    """Fit one candidate on the steady-sliding rails' runs; the decision record.
+def split_runs(d: RailRuns, cand: Candidate, fit_speed_from_m_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(fitted, held out) masks (B,) of a rail's runs for a candidate.
 
-    The fits' progress is kept in ``state`` under a key of the decision's ``number``, the candidate
-    and the rail, so a candidate tried again on an extended model starts afresh.
+    Fitted: its evidence runs (every run when it names none) that the speed rule admits (at or
+    above ``fit_speed_from_m_s``; at or below for a slow-run candidate), or all its evidence runs
+    when the rule admits none. Held out: every other run (for a slow-run candidate, every other
+    slow run: the effect acts there). When that leaves none, the fitted runs at the middle one of
+    their speeds are held out instead (one fold of leave-one-speed-out).
     """
-    rss0 = rss1 = 0.0
-    n_bins = 0
-    err0, err1 = [], []
-    fitted = {}
+    speed = np.array([r.speed_m_s for r in d.runs])
+    admitted = speed <= fit_speed_from_m_s if cand.slow_runs else speed >= fit_speed_from_m_s
+    seen = np.array([r.run_id in cand.fit_runs for r in d.runs]) if cand.fit_runs else np.ones(len(speed), bool)
+    fit = seen & admitted
+    if not fit.any():
+        fit = seen if seen.any() else admitted
+    held = ~fit & admitted if cand.slow_runs else ~fit
+    if not held.any():
+        speeds = np.unique(speed[fit])
+        if len(speeds) >= 2:
+            held = fit & (speed == speeds[len(speeds) // 2])
+            fit = fit & ~held
+    return fit, held
+
+
+def predicted_lines(d: RailRuns, psd_without: np.ndarray, psd_with: np.ndarray, rise_db: float = 6.0,
+                    above_floor_db: float = 6.0) -> list[dict]:
+    """The strongest line a candidate adds to each run's model, and whether the data has it.
+
+    A run's predicted line is the band bin where the model with the candidate stands highest above the
+    model without it, if by ``rise_db`` or more and ``above_floor_db`` above the noise floor (runs
+    where it predicts nothing above the floor are left out). The data has it when the measured level
+    there (best of ±1 bin) stands at least half the predicted rise above the model without it.
+
+    Args:
+        psd_without, psd_with: simulated PSD (B, F) of the rail's runs.
+    """
+    floor = 10 * np.log10(d.noise)[:, None]
+    db0, db1 = 10 * np.log10(psd_without + 10 ** (floor / 10)), 10 * np.log10(psd_with + 10 ** (floor / 10))
+    rise = np.where(d.weights > 0, db1 - db0, -np.inf)
+    out = []
+    for i, run in enumerate(d.runs):
+        k = int(np.argmax(rise[i]))
+        if rise[i, k] < rise_db or db1[i, k] - floor[i, 0] < above_floor_db:
+            continue
+        near = slice(max(k - 1, 0), k + 2)
+        seen = float(np.max(d.db[i, near] - db0[i, near]))
+        out.append({"run": run.run_id, "frequency_hz": float(d.frequency_Hz[k]), "predicted_db": float(rise[i, k]),
+                    "seen_db": seen, "present": bool(seen >= 0.5 * rise[i, k])})
+    return out
+
+
+def _scores(sim: RailSimulator, psd: np.ndarray, keep: np.ndarray, statistics: bool, segment: int):
+    """(RSS, n_eff, weighted RMS error) of runs ``keep`` (B,) for simulated PSD (B, F): of the weighted dB
+    residuals (n_eff :func:`fitting.select.spectral_n_eff`), or of the band levels (stick–slip: one
+    observation per run and band)."""
+    d = sim.data
+    if statistics:
+        r = (sim.statistics_db(psd) - sim.statistics_db(d.psd))[keep]
+        return float(np.sum(r**2)), float(r.size), float(np.sqrt(np.mean(r**2)))
+    r = np.asarray(spectral_residuals(jnp.asarray(psd), d.db, d.noise, d.weights))[keep]
+    per_run = np.sqrt(np.sum(r**2, axis=1))
+    return float(np.sum(r**2)), spectral_n_eff(d.weights[keep], segment), float(np.sqrt(np.mean(per_run**2)))
+
+
+def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[str], current: _RunModel,
+                    base_psd: dict[str, np.ndarray], cand: Candidate, cfg: CloseLoopConfig, state: ResumeState,
+                    number: int, progress: bool) -> dict:
+    """Fit one candidate on some of the steady rails' runs and judge it on the others; the decision record.
+
+    Fitted on the runs :func:`split_runs` picks (Levenberg–Marquardt, or the grid search on band
+    statistics for a slow-run candidate), then simulated once at the fitted point on every run of
+    the steady rails. It is accepted only when
+
+    * on the fitted runs, ``cfg.selection`` accepts it (BIC gain and error drop);
+    * on the held-out runs, its BIC gain exceeds ``selection.min_bic_gain`` and their error falls;
+    * every line it predicts above the noise floor, in any run, is in the data (:func:`predicted_lines`;
+      not for a slow-run candidate, whose stick–slip runs have no stable lines).
+
+    The BIC counts every parameter the candidate brings (fitted and read off the lines). ``base_psd``:
+    the current model's PSD (B, F) of each rail's runs. The fits' progress is kept in ``state``
+    under a key of ``number``, the candidate and the rail, so a candidate tried again on an extended
+    model starts afresh.
+    """
+    segment = int(round(SEGMENT_S * model.rig.sample_rate_hz))
+    fitted, std, splits = {}, {}, {}
     for rail in steady:
-        d = data[rail]
-        keep = np.array([(r.speed_m_s <= cfg.fit_speed_from_m_s) if cand.slow_runs else
-                         (r.speed_m_s >= cfg.fit_speed_from_m_s) for r in d.runs])
-        d = d.subset(keep) if keep.sum() >= 2 else d
+        fit, held = split_runs(data[rail], cand, cfg.fit_speed_from_m_s)
+        if not fit.any():
+            continue
+        d = data[rail].subset(fit)
         spec = current.spec(rail, cand.unknowns, frozenset({cand.name}), cand.held)
-        base_psd, base_err = _psd_and_errors(model, d, current.spec(rail))
-        r0, n = _rss(d, base_psd)
         sim = RailSimulator(model, d, spec, np.concatenate([cand.starts * 3.0, cand.starts / 3.0]))
         label = f"fit {cand.name} on rail {rail}"
         key = f"effect:{number}:{cand.name}:{rail}"
         if cand.slow_runs:
-            theta, _, _ = grid_search(sim, cand.starts[0], span=np.asarray(cand.span), points=7, rounds=3,
-                                      progress=progress, label=label, state=state, key=key)
+            theta, sd, _ = grid_search(sim, cand.starts[0], span=np.asarray(cand.span), points=7, rounds=3,
+                                       progress=progress, label=label, state=state, key=key)
         else:
-            theta = descend(sim, cand.starts, iterations=cfg.effect_iterations, state=state, key=key,
-                            progress=progress, label=label).theta
-        psd = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
-        r1, _ = _rss(d, psd)
-        rss0, rss1, n_bins = rss0 + r0, rss1 + r1, n_bins + n
-        err0 += list(base_err)
-        err1 += list(sim.errors_db(psd))
-        fitted[rail] = theta
-    # one parameter set for all rails: the rail with most runs decides (effects are of the drive and chain)
-    rail = max(fitted, key=lambda r: len(data[r].runs))
+            res = descend(sim, cand.starts, iterations=cfg.effect_iterations, state=state, key=key,
+                          progress=progress, label=label)
+            theta, sd = res.theta, np.sqrt(np.clip(np.diag(res.cov), 0.0, None))
+        fitted[rail], std[rail], splits[rail] = theta, sd, (fit, held)
+    if not fitted:
+        return {"name": cand.name, "params": {}, "params_SI": {}, "std_SI": {}, "accepted": False,
+                "criterion_gain": 0.0, "evidence": f"{cand.evidence}; no steady run to fit it on — not added"}
+    # one parameter set for all rails: the rail with most fitted runs decides (effects are of the drive and chain)
+    rail = max(fitted, key=lambda r: int(splits[r][0].sum()))
     values = dict(zip(cand.unknowns, (float(x) for x in fitted[rail]))) | cand.held
-    gain = spectral_bic(rss0, n_bins, 0) - spectral_bic(rss1, n_bins, len(cand.unknowns))
-    e0, e1 = float(np.sqrt(np.mean(np.square(err0)))), float(np.sqrt(np.mean(np.square(err1))))
-    rule = cfg.selection
-    accepted = rule.accepts(gain, e0, e1)
-    verdict = "added" if accepted else "not added"
-    evidence = (f"{cand.evidence}; fitted: spectral error of the fitted runs {e0:.2f} → {e1:.2f} dB, "
-                f"BIC gain {gain:.1f} (threshold {rule.min_bic_gain:g}, and ≥ {100 * rule.min_error_drop:g} % "
-                f"lower error) — {verdict}")
-    return {"name": cand.name, "params": _with_units(values), "params_SI": values, "evidence": evidence,
-            "criterion_gain": float(gain), "accepted": bool(accepted), "error_before_db": e0, "error_after_db": e1}
+    theta = np.asarray([values[n] for n in cand.unknowns])
+    k = len(cand.unknowns) + len(cand.held)
+    sums = {"fit": np.zeros(6), "held": np.zeros(6)}  # rss0, rss1, n_eff, Σe0², Σe1², runs
+    lines = []
+    for r in fitted:
+        sim = RailSimulator(model, data[r], current.spec(r, cand.unknowns, frozenset({cand.name}), cand.held),
+                            np.stack([theta * 3.0, theta / 3.0]))
+        psd = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+        for part, keep in zip(("fit", "held"), splits[r]):
+            if keep.any():
+                r0, n, e0 = _scores(sim, base_psd[r], keep, cand.slow_runs, segment)
+                r1, _, e1 = _scores(sim, psd, keep, cand.slow_runs, segment)
+                sums[part] += [r0, r1, n, e0**2 * keep.sum(), e1**2 * keep.sum(), keep.sum()]
+        if not cand.slow_runs:
+            lines += predicted_lines(data[r], base_psd[r], psd)
+    out = {}
+    for part, (r0, r1, n, s0, s1, b) in sums.items():
+        gain = bic(r0, max(n, 1.0), 0) - bic(r1, max(n, 1.0), k) if b else float("nan")
+        out[part] = {"runs": int(b), "n_eff": float(n), "bic_gain": float(gain),
+                     "error_before_db": float(np.sqrt(s0 / b)) if b else float("nan"),
+                     "error_after_db": float(np.sqrt(s1 / b)) if b else float("nan")}
+    f, h = out["fit"], out["held"]
+    reasons = cfg.selection.reasons(f["bic_gain"], f["error_before_db"], f["error_after_db"])
+    reasons += [f"held out: {x}" for x in held_out_reasons(cfg.selection, int(h["runs"]), h["bic_gain"],
+                                                           h["error_before_db"], h["error_after_db"])]
+    absent = [x for x in lines if not x["present"]]
+    if absent:
+        reasons.append("its predicted line is not in the data in " + ", ".join(
+            f"{x['run']} ({x['frequency_hz']:.2f} Hz, +{x['predicted_db']:.1f} dB predicted, "
+            f"{x['seen_db']:+.1f} dB seen)" for x in absent))
+    accepted = not reasons
+    what = "band statistics" if cand.slow_runs else "spectral error"
+    evidence = (f"{cand.evidence}; fitted on {f['runs']} run(s): {what} {f['error_before_db']:.2f} → "
+                f"{f['error_after_db']:.2f} dB, BIC gain {f['bic_gain']:.1f} (k = {k}, n_eff = {f['n_eff']:.0f}); "
+                f"held out {h['runs']} run(s): {h['error_before_db']:.2f} → {h['error_after_db']:.2f} dB, "
+                f"BIC gain {h['bic_gain']:.1f} (n_eff = {h['n_eff']:.0f}); predicted lines in the data: "
+                f"{len(lines) - len(absent)} of {len(lines)} — "
+                + ("added" if accepted else "not added: " + "; ".join(reasons)))
+    return {"name": cand.name, "params": _with_units(values), "params_SI": values,
+            "std_SI": dict(zip(cand.unknowns, (float(x) for x in std[rail]))),
+            "evidence": evidence, "criterion_gain": float(h["bic_gain"]), "accepted": bool(accepted),
+            "fitted_runs": out["fit"], "held_out_runs": out["held"], "predicted_lines": lines,
+            "error_before_db": f["error_before_db"], "error_after_db": f["error_after_db"]}
 
 
 def _with_units(values: dict) -> dict:

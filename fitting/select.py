@@ -12,8 +12,11 @@ little.  Of the candidates of a round that pass, the one with the largest
 gain is added.
 
 BIC = n·ln(RSS/n) + k·ln n with n the number of independent observations
-(all samples of the tensile tests; half the weighted bins of the spectra,
-whose Hann-windowed neighbours are correlated).
+(all samples of the tensile tests; for the spectra :func:`spectral_n_eff`: the
+weighted bins' Kish effective number, divided by the correlation of
+neighbouring Hann-windowed Welch bins).  k counts every parameter the
+candidate brings, the ones read off the residual (a gear ratio, cavities)
+as well as the fitted ones.
 """
 
 from __future__ import annotations
@@ -23,12 +26,48 @@ import math
 from collections.abc import Callable, Sequence
 from typing import TypeVar
 
+import numpy as np
+
 T = TypeVar("T")
 
 
 def bic(rss: float, n: float, k: int) -> float:
     """n·ln(RSS/n) + k·ln n (RSS floored at 1e-300)."""
     return n * math.log(max(rss, 1e-300) / n) + k * math.log(n)
+
+
+def hann_window(segment: int) -> np.ndarray:
+    """The periodic Hann window of :func:`fitting.spectra.welch_psd`, (segment,)."""
+    return 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(segment) / segment)
+
+
+def bin_correlation(segment: int) -> float:
+    """1 + 2·Σ_k ρ_k² of a Hann-windowed periodogram: ρ_k the correlation of DFT bins k apart
+    (|DFT(w²)|_k / Σw²; for Hann ρ_1 = 2/3, ρ_2 = 1/6, so 35/18 ≈ 1.94): how many bins carry
+    one independent value."""
+    w2 = hann_window(segment) ** 2
+    rho = np.abs(np.fft.rfft(w2))[1:] / w2.sum()
+    return float(1.0 + 2.0 * np.sum(rho**2))
+
+
+def welch_dof(samples: int, segment: int) -> float:
+    """Degrees of freedom ν of a Welch PSD bin: Hann segments of ``segment`` samples, 50 % overlap,
+    over ``samples``; ν = 2K/(1 + 2Σ_j (1 − j/K)·ρ(j)²), ρ(j) the window's overlap correlation
+    (Welch 1967; ρ(1) = 1/6 for Hann at 50 %)."""
+    w = hann_window(segment)
+    step = segment // 2
+    k = max(1, (samples - segment) // step + 1)
+    lags = range(1, min(k, -(-segment // step)))  # segments j apart overlap while j·step < segment
+    rho = {j: float(np.dot(w[j * step:], w[:segment - j * step]) / np.dot(w, w)) for j in lags}
+    return 2.0 * k / (1.0 + 2.0 * sum((1 - j / k) * r**2 for j, r in rho.items()))
+
+
+def spectral_n_eff(weights: np.ndarray, segment: int) -> float:
+    """Independent observations in weighted dB residuals (B, F): Σ over runs of Kish's effective
+    number (Σw)²/Σw², over :func:`bin_correlation`."""
+    w = np.asarray(weights, float)
+    kish = np.sum(w, axis=-1) ** 2 / np.maximum(np.sum(w**2, axis=-1), 1e-300)
+    return max(float(np.sum(kish)) / bin_correlation(segment), 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +103,20 @@ BIC gain of 41–50 with an RMSE drop of 0.8–0.9 %, tests/test_material_effect
 
 RUN_RULE = SelectionRule(min_bic_gain=10.0, min_error_drop=0.05)
 """The run-side effects of the close loop: the spectral error of the fitted runs must fall by 5 %."""
+
+
+def held_out_reasons(rule: SelectionRule, runs: int, bic_gain: float, error_before: float,
+                     error_after: float) -> list[str]:
+    """Why a candidate fails on the runs it was not fitted on, in words (empty: it passes): there must
+    be such runs, its BIC gain on them must exceed ``rule.min_bic_gain`` and their error must fall."""
+    if runs == 0:
+        return ["no run to judge it on"]
+    out = []
+    if not bic_gain > rule.min_bic_gain:
+        out.append(f"BIC gain {bic_gain:.1f} is not above {rule.min_bic_gain:g}")
+    if not error_after < error_before:
+        out.append(f"the error does not fall ({error_before:.2f} → {error_after:.2f} dB)")
+    return out
 
 
 def best_accepted(candidates: Sequence[T], passes: Callable[[T], bool], gain: Callable[[T], float]) -> T | None:

@@ -20,7 +20,7 @@ from jaxchain.io import write_csv_atomic, write_text_atomic
 from jaxchain.model import GRAVITY_M_S2, build_model
 from jaxchain.params import EffectParams, FrictionParams, ParameterSet, ZenerParams
 from jaxchain.rig import DEFAULT_RIG_PATH, Rig, Run, load_rig
-from jaxchain.simulate import run_model
+from jaxchain.simulate import choose_time_step, run_model
 
 from .tensile import virtual_tensile_test
 
@@ -34,11 +34,14 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
                           noise_m_s2: float = 0.02, segment_links: int = 4, seed: int = 0,
                           rig_toml: Path = DEFAULT_RIG_PATH, friction_drift: dict[str, FrictionParams] | None = None,
                           friction_noise: float = 0.004, effects: frozenset[str] = frozenset(),
-                          effect_params: EffectParams = EffectParams()) -> Path:
+                          effect_params: EffectParams = EffectParams(), dt_factor: float = 1.0) -> Path:
     """Simulate ``runs`` and write them as a dataset folder; returns its path.
 
     Args:
         pset: the parameters the runs are made with (friction per rail).
+        segment_links, dt_factor: the fidelity the runs are made at: links per segment, and the time
+            step as a fraction of the default one (:func:`jaxchain.simulate.choose_time_step`); data
+            made finer than the analysis (smaller ``segment_links``, ``dt_factor`` < 1) is no inverse crime.
         friction_drift: per rail, the characteristic friction.csv reports instead of
             the one in force (default: the one in force); measured at 0, 10, 30,
             50 kg and 0.05–0.30 m/s with ``friction_noise`` scatter.
@@ -53,7 +56,8 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
     model = build_model(rig, segment_links)
     for r in runs:
         p = dataclasses.replace(pset.for_run(r.speed_m_s, r.load_kg, r.rail, r.teeth), effects=effect_params)
-        rec = run_model(model, p, duration_s, progress=False, effects=effects).record
+        dt_s = choose_time_step(model, p)[0] * dt_factor if dt_factor != 1.0 else None
+        rec = run_model(model, p, duration_s, dt_s=dt_s, progress=False, effects=effects).record
         accel = rec.accel_m_s2.to_numpy() + rng.normal(scale=noise_m_s2, size=len(rec))
         write_csv_atomic(pd.DataFrame({"time_s": rec.time_s, "accel_m_s2": accel}), out / "runs" / f"{r.run_id}.csv")
     write_csv_atomic(pd.DataFrame([{"run_id": r.run_id, "speed_m_s": r.speed_m_s, "load_kg": r.load_kg,

@@ -1,0 +1,113 @@
+"""Honest model selection in the close loop: a candidate is judged on runs it was not fitted on.
+
+The data are made finer than the analysis (K = 5 links per segment and half the default time step,
+analysed at K = 10), with an effect outside the catalog: a drive-speed ripple at a fixed 23 Hz.
+A ``drive_ripple`` at the sprocket order that puts its line on 23 Hz in one run explains that run
+perfectly (the two terms are the same there) — and predicts lines at 15.7, 31.4 and 34.5 Hz in the
+others, which the data lack.
+"""
+
+import numpy as np
+import pytest
+
+from fitting.close_loop import (
+    CloseLoopConfig,
+    _psd_and_errors,
+    _RunModel,
+    candidate_of,
+    judge_candidate,
+    predicted_lines,
+    split_runs,
+)
+from fitting.friction import friction_csv_start, prepare_rail
+from fitting.run_residuals import base_frequencies
+from fitting.select import RUN_RULE, bic, bin_correlation, spectral_n_eff, welch_dof
+from fitting.virtual_rig import run_id, write_virtual_dataset
+from jaxchain import build_model, load_dataset, load_params
+from jaxchain.params import EffectParams
+from jaxchain.rig import Run
+
+K_DATA, K = 5, 10
+RUN_IN_S = 5.0
+FAST = [(0.15, 50.0, 12), (0.22, 10.0, 12), (0.30, 50.0, 12), (0.22, 50.0, 8)]
+CFG = CloseLoopConfig(segment_links=K, run_in_s=RUN_IN_S, fit_friction=False, effect_iterations=3)
+
+
+@pytest.fixture(scope="module")
+def fixed_line(tmp_path_factory):
+    runs = [Run(run_id(v, m, "A", z), v, m, "A", z) for v, m, z in FAST]
+    path = write_virtual_dataset(tmp_path_factory.mktemp("fixed") / "ds", load_params(), runs, duration_s=14.0,
+                                 segment_links=K_DATA, dt_factor=0.5, seed=11, effects=frozenset({"fixed_ripple"}),
+                                 effect_params=EffectParams(fixed_ripple_amplitude=0.012, fixed_ripple_hz=23.0))
+    return load_dataset(path)
+
+
+def test_a_fitted_candidate_whose_lines_are_absent_elsewhere_is_rejected(fixed_line):
+    ds = fixed_line
+    model = build_model(ds.rig, K)
+    pset = load_params()
+    current = _RunModel(pset.material, pset.drive, {"A": tuple(friction_csv_start(ds, "A"))}, frozenset(),
+                        EffectParams())
+    data = {"A": prepare_rail(ds, "A", RUN_IN_S, CFG.band)}
+    base = _psd_and_errors(model, data["A"], current.spec("A"))[0]
+    evidence = "v0.22_m10_A_z12"
+    f_rot = base_frequencies(next(r for r in ds.runs if r.run_id == evidence), ds.rig)["sprocket"]
+    cand = candidate_of("drive_ripple", {"ripple_ratio": 23.0 / f_rot}, "the 23 Hz line of one run", 1.0,
+                        (evidence,))
+    fit, held = split_runs(data["A"], cand, CFG.fit_speed_from_m_s)
+    assert [r.run_id for r, f in zip(data["A"].runs, fit) if f] == [evidence]
+    assert held.sum() == 3
+    d = judge_candidate(model, data, ["A"], current, {"A": base}, cand, CFG, None, 0, False)
+    f, h = d["fitted_runs"], d["held_out_runs"]
+    # on the run it was fitted to it passes the in-sample rule (what the close loop used to apply) …
+    assert RUN_RULE.accepts(f["bic_gain"], f["error_before_db"], f["error_after_db"]), d["evidence"]
+    # … but the held-out runs get worse, so their BIC gain binds, and its lines are absent there
+    assert h["error_after_db"] > h["error_before_db"]
+    assert h["bic_gain"] < RUN_RULE.min_bic_gain
+    absent = {x["run"] for x in d["predicted_lines"] if not x["present"]}
+    assert absent and evidence not in absent
+    assert d["accepted"] is False
+    assert d["params"]["ripple_amplitude"] == pytest.approx(0.012, rel=0.3)  # it did fit the one run
+
+
+def test_predicted_lines_are_checked_against_the_data():
+    """A synthetic rail: the candidate adds a 12 dB line in both runs; the data have it in the first only."""
+    from fitting.friction import RailRuns
+
+    f = np.linspace(0, 100, 401)
+    noise = np.array([1e-6, 1e-6])
+    base = np.full((2, f.size), 1e-4)
+    cand = base.copy()
+    cand[:, 120] *= 10 ** 1.2
+    meas = base.copy()
+    meas[0, 121] *= 10 ** 1.0  # one bin off and 10 dB: present (≥ half the 12 dB predicted)
+    meas[1, 120] *= 10 ** 0.3  # 3 dB: absent
+    runs = tuple(Run(f"r{i}", 0.2, 10.0, "A", 12) for i in range(2))
+    d = RailRuns("A", runs, f, meas, noise, np.ones((2, f.size)), 14.0, 5.0)
+    found = predicted_lines(d, base, cand)
+    assert [(x["run"], x["present"]) for x in found] == [("r0", True), ("r1", False)]
+    assert found[0]["frequency_hz"] == pytest.approx(f[120])
+    assert predicted_lines(d, base, base) == []  # nothing predicted, nothing to check
+
+
+def test_n_eff_and_welch_dof_against_closed_forms():
+    # Hann: neighbouring periodogram bins correlate by ρ1 = 2/3, ρ2 = 1/6 (squared: 4/9, 1/36)
+    assert bin_correlation(2048) == pytest.approx(1 + 2 * (4 / 9 + 1 / 36), rel=1e-9)
+    # Welch 1967, Hann at 50 % overlap: ν = 2K/(1 + 2(1 − 1/K)/36)
+    for k in (3, 9):
+        assert welch_dof(1024 * (k + 1), 2048) == pytest.approx(2 * k / (1 + 2 * (1 - 1 / k) / 36), rel=1e-3)
+    # equal weights: every bin counts; one weight dominating: about one bin
+    assert spectral_n_eff(np.ones((1, 350)), 2048) == pytest.approx(350 / bin_correlation(2048))
+    w = np.ones((1, 350))
+    w[0, 0] = 1e6
+    assert spectral_n_eff(w, 2048) == pytest.approx(1.0, abs=0.01)
+
+
+def test_the_bic_penalty_counts_held_parameters():
+    """A ratio read off a line is a parameter: with it counted, a gain of one fitted parameter's penalty
+    (ln n) is no longer enough."""
+    n = 400.0
+    rss0 = 1.0
+    rss1 = rss0 * np.exp(-(np.log(n) + 10.5) / n)  # gain 10.5 with k = 1
+    assert bic(rss0, n, 0) - bic(rss1, n, 1) > 10
+    assert bic(rss0, n, 0) - bic(rss1, n, 2) < 10
