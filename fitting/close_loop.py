@@ -61,7 +61,7 @@ from .friction import (
     grid_search,
     prepare_rail,
 )
-from .run_residuals import LineGroup, find_lines, group_lines, residual_db
+from .run_residuals import LineGroup, attach_companions, find_lines, group_lines, residual_db
 from .select import RUN_RULE, SelectionRule, best_accepted, bic, held_out_reasons, spectral_n_eff
 from .spectra import SEGMENT_S, spectral_residuals
 
@@ -205,7 +205,8 @@ def _lines(model_rig, data: RailRuns, psd: np.ndarray, band, strength_db: float)
     above = 10 * np.log10(np.maximum(data.psd, 1e-300) / data.noise[:, None])
     lines = find_lines(data.frequency_Hz, resid, above, [r.run_id for r in data.runs], band,
                        min_strength_db=strength_db)
-    return group_lines(lines, {r.run_id: r for r in data.runs}, model_rig, float(data.frequency_Hz[1]))
+    runs, resolution = {r.run_id: r for r in data.runs}, float(data.frequency_Hz[1])
+    return attach_companions(group_lines(lines, runs, model_rig, resolution), runs, model_rig, resolution)
 
 
 def _harmonic_excess(data: RailRuns, psd: np.ndarray, pitch_m: float, band) -> dict[str, float]:

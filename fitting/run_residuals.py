@@ -6,18 +6,29 @@ included), in dB, after run-in. A *line* is a peak of that residual standing
 A line is followed across runs of different speed and teeth:
 
 * **order-locked** — it sits at the same multiple (order) of a base frequency
-  of each run: the meshing frequency f_z = v/p, the sprocket rotation
-  f_z/z, or the chain circulation v/L; orders are reported as decimals and,
-  where one fits, as a simple fraction (f_z/2 … f_z/6);
+  of each run: the meshing frequency f_z = v/p or the sprocket rotation
+  f_s = f_z/z; orders are reported as decimals and, where one fits, as a
+  simple fraction (f_z/2 … f_z/6). The chain circulation v/L is no family of
+  its own: it is f_z/links in every run, so an order of it is an order of
+  f_z (links × smaller) that matches in exactly the same runs, and the tie
+  rule always gave the line to the meshing family;
 * **fixed** — it sits at the same frequency in Hz whatever the speed;
 * **single** — not followed: seen in fewer than ``min_runs`` runs (default 3), or only
   in runs that cannot tell the hypotheses apart (all at the same speed, or
   for an order all with the same base frequency).
 
 The hypothesis that matches the line in the most runs wins; on a tie an order
-of the meshing frequency goes first, then the sprocket, the circulation, and
-a fixed frequency last. Three runs guard against the coincidences that
+of the meshing frequency goes first, then the sprocket, and a fixed
+frequency last. Three runs guard against the coincidences that
 intermodulation lines produce between two runs.
+
+A line's **companions** — its harmonics m·f and its sidebands f ± k·f_z and
+f ± k·f_s (f_s = f_z/z the sprocket rotation) in each run — belong to it
+(:func:`attach_companions`): they are reported with it and never become
+separate candidates. A sideband group of a fixed line can look order-locked
+at two speeds (37 Hz − f_z at f_z = 8.99 and 6.59 Hz sits at sprocket order
+37.26 with z = 12 and 8), which is how a spurious ``drive_ripple`` was
+once added.
 """
 
 from __future__ import annotations
@@ -30,14 +41,14 @@ from scipy.signal import find_peaks
 
 from jaxchain.rig import Rig, Run
 
-FAMILIES = ("meshing", "sprocket", "circulation")
+FAMILIES = ("meshing", "sprocket")
 """Base frequencies an order may refer to (see :func:`base_frequencies`)."""
 
 
 def base_frequencies(run: Run, rig: Rig) -> dict[str, float]:
-    """{family: Hz} of a run: meshing f_z = v/p, sprocket f_z/z, circulation v/L."""
+    """{family: Hz} of a run: meshing f_z = v/p, sprocket f_s = f_z/z."""
     fz = run.speed_m_s / rig.pitch_m
-    return {"meshing": fz, "sprocket": fz / run.teeth, "circulation": run.speed_m_s / (rig.links * rig.pitch_m)}
+    return {"meshing": fz, "sprocket": fz / run.teeth}
 
 
 def residual_db(psd_meas: np.ndarray, psd_sim: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -67,6 +78,8 @@ class LineGroup:
         fraction: a meshing order as a simple fraction "p/q" (q ≤ 6) where it is one within 1 %.
         frequency_hz: median frequency over the runs; strength_db: median strength.
         lines: the line in each run.
+        companions: (relation, group) of its harmonics and sidebands (:func:`attach_companions`),
+            e.g. ("f − 1·f_z", …).
     """
 
     kind: str
@@ -76,6 +89,7 @@ class LineGroup:
     frequency_hz: float
     strength_db: float
     lines: tuple[ResidualLine, ...]
+    companions: tuple[tuple[str, LineGroup], ...] = ()
 
     @property
     def run_ids(self) -> tuple[str, ...]:
@@ -83,16 +97,20 @@ class LineGroup:
 
     def describe(self) -> str:
         where = ", ".join(f"{line.run_id} {line.frequency_hz:.2f} Hz" for line in self.lines)
+        with_ = "".join(f"; with its {rel} ({len(g.lines)} run(s))" for rel, g in self.companions)
         if self.kind == "order":
             frac = f" = {self.fraction}" if self.fraction else ""
             return (f"line at order {self.order:.3f}{frac} of the {self.family} frequency, "
-                    f"{self.strength_db:.1f} dB above the model ({where})")
-        return f"{self.kind} line at {self.frequency_hz:.2f} Hz, {self.strength_db:.1f} dB above the model ({where})"
+                    f"{self.strength_db:.1f} dB above the model ({where}){with_}")
+        return (f"{self.kind} line at {self.frequency_hz:.2f} Hz, {self.strength_db:.1f} dB above the model "
+                f"({where}){with_}")
 
     def to_json(self) -> dict:
         return {"kind": "line", "frequency_hz": self.frequency_hz, "order_locked": self.kind == "order",
                 "order": self.order, "order_of": self.family, "fraction": self.fraction,
-                "strength_db": self.strength_db, "runs": list(self.run_ids)}
+                "strength_db": self.strength_db, "runs": list(self.run_ids),
+                "companions": [{"relation": rel, "frequency_hz": g.frequency_hz, "strength_db": g.strength_db,
+                                "runs": list(g.run_ids)} for rel, g in self.companions]}
 
 
 def peak_frequency(freq: np.ndarray, level_db: np.ndarray, k: int) -> float:
@@ -183,3 +201,66 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
         used = {id(m) for m in members}
         left = [line for line in left if id(line) not in used]
     return groups
+
+
+HARMONICS = (2, 3, 4)
+"""Multiples m of a line's frequency that are its harmonics."""
+
+SIDEBAND_ORDERS = (1, 2, 3)
+"""Multiples k of f_z and of f_s at which a line's sidebands f ± k·f_z, f ± k·f_s sit."""
+
+
+def _relations(f: float, base: dict[str, float]) -> list[tuple[str, float]]:
+    """(name, frequency) of a line's companions in one run: m·f, then f ± k·f_z, then f ± k·f_s."""
+    out = [(f"{m}·f", m * f) for m in HARMONICS]
+    for sym, fam in (("f_z", "meshing"), ("f_s", "sprocket")):
+        out += [(f"f {sign} {k}·{sym}", f + s * k * base[fam]) for k in SIDEBAND_ORDERS
+                for sign, s in (("−", -1), ("+", 1))]
+    return out
+
+
+def _frequency_in(g: LineGroup, run_id: str, base: dict[str, dict[str, float]]) -> float | None:
+    """Where line group ``g`` sits in a run: its own line there, else what its kind predicts
+    (order × the run's base frequency, or the fixed frequency); None for a single line of another run."""
+    own = [line.frequency_hz for line in g.lines if line.run_id == run_id]
+    if own:
+        return own[0]
+    if g.kind == "order" and g.family is not None and g.order is not None:
+        return g.order * base[run_id][g.family]
+    return g.frequency_hz if g.kind == "fixed" else None
+
+
+def attach_companions(groups: list[LineGroup], runs: dict[str, Run], rig: Rig, resolution_hz: float) -> list[LineGroup]:
+    """The groups that are no other's harmonic or sideband, each with its companions attached.
+
+    Groups are taken strongest first (strength × runs). A group is a companion of an earlier
+    (parent) group when every one of its lines sits, in its own run, at the same relation to the
+    parent (:func:`_relations`: m·f, f ± k·f_z or f ± k·f_s, one m or ±k for all its lines), within
+    max(1.5 bins, 1 %).
+    """
+    base = {rid: base_frequencies(run, rig) for rid, run in runs.items()}
+    parents: list[LineGroup] = []
+
+    def relation(parent: LineGroup, g: LineGroup) -> str | None:
+        names: set[str] | None = None
+        for line in g.lines:
+            f = _frequency_in(parent, line.run_id, base)
+            if f is None:
+                return None
+            hit = {name for name, target in _relations(f, base[line.run_id])
+                   if abs(line.frequency_hz - target) <= max(1.5 * resolution_hz, 0.01 * target)}
+            names = hit if names is None else names & hit
+            if not names:
+                return None
+        order = [name for name, _ in _relations(1.0, base[g.lines[0].run_id])]
+        return min(names, key=order.index) if names else None
+
+    for g in sorted(groups, key=lambda g: -g.strength_db * len(g.lines)):
+        for i, p in enumerate(parents):
+            rel = relation(p, g)
+            if rel is not None:
+                parents[i] = dataclasses.replace(p, companions=p.companions + ((rel, g),))
+                break
+        else:
+            parents.append(g)
+    return parents

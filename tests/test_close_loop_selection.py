@@ -111,3 +111,37 @@ def test_the_bic_penalty_counts_held_parameters():
     rss1 = rss0 * np.exp(-(np.log(n) + 10.5) / n)  # gain 10.5 with k = 1
     assert bic(rss0, n, 0) - bic(rss1, n, 1) > 10
     assert bic(rss0, n, 0) - bic(rss1, n, 2) < 10
+
+
+def test_sidebands_and_harmonics_belong_to_their_line():
+    """The issue's case on a synthetic line list: a fixed 37 Hz line in every run, its lower meshing
+    sideband 37 − f_z in three runs at two speeds (which on its own groups as a sprocket order), its
+    harmonic at 74 Hz, a sprocket sideband in one run — and a real gear-stage line at sprocket order 17.3."""
+    from fitting.run_residuals import ResidualLine, attach_companions, base_frequencies, group_lines
+    from jaxchain.rig import load_rig
+
+    rig = load_rig()
+    runs = {r.run_id: r for r in (Run(run_id(v, m, "A", z), v, m, "A", z) for v, m, z in
+                                  ((0.3012, 10.0, 12), (0.3012, 50.0, 12), (0.2208, 50.0, 8), (0.22, 10.0, 12),
+                                   (0.15, 50.0, 12), (0.08, 10.0, 12)))}
+    base = {rid: base_frequencies(r, rig) for rid, r in runs.items()}
+    lines = [ResidualLine(rid, 37.0, 25.0, 30.0) for rid in runs]
+    sidebands = ["v0.30_m10_A_z12", "v0.30_m50_A_z12", "v0.22_m50_A_z8"]
+    lines += [ResidualLine(rid, f, 12.0, 15.0) for rid, f in zip(sidebands, (27.80, 27.86, 30.45))]  # the issue's
+    lines += [ResidualLine(rid, 74.0, 11.0, 14.0) for rid in list(runs)[:3]]
+    lines += [ResidualLine("v0.15_m50_A_z12", 37.0 + base["v0.15_m50_A_z12"]["sprocket"], 10.5, 12.0)]
+    gear = list(runs)[2:6]
+    lines += [ResidualLine(rid, 17.3 * base[rid]["sprocket"], 20.0, 25.0) for rid in gear]
+    lines += [ResidualLine("v0.08_m10_A_z12", 61.3, 10.2, 11.0)]  # unrelated, one run
+    res = 100.0 / 409
+    groups = group_lines(lines, runs, rig, res)
+    trap = [g for g in groups if g.kind == "order" and set(g.run_ids) == set(sidebands)]
+    assert trap and trap[0].family == "sprocket"  # what used to become a drive_ripple candidate
+    parents = attach_companions(groups, runs, rig, res)
+    by_kind = {(g.kind, round(g.frequency_hz, 1) if g.kind != "order" else round(g.order, 1)): g for g in parents}
+    assert set(by_kind) == {("fixed", 37.0), ("order", 17.3), ("single", 61.3)}
+    rel = {r: set(g.run_ids) for r, g in by_kind[("fixed", 37.0)].companions}
+    assert rel == {"f − 1·f_z": set(sidebands), "2·f": set(list(runs)[:3]), "f + 1·f_s": {"v0.15_m50_A_z12"}}
+    assert by_kind[("order", 17.3)].companions == ()
+    assert [c["relation"] for c in by_kind[("fixed", 37.0)].to_json()["companions"]] == [
+        r for r, _ in by_kind[("fixed", 37.0)].companions]
