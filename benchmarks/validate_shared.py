@@ -118,10 +118,17 @@ def validate(data: Path, out: Path, only: tuple[str, ...]) -> pd.DataFrame:
                 kinds = [e["kind"] for e in hidden.get("effect", [])]
                 rows.append({"dataset": ds, "command": "close-loop", "parameter": "effects added",
                              "truth": ", ".join(kinds) or "none", "fit": ", ".join(found) or "none", "seconds": sec})
-                lines = [f"{u.get('frequency_Hz', float('nan')):.1f} Hz ({u.get('order_of', '?')})"
-                         for u in rep.get("unexplained", [])]
+                def lines(section, rep=rep):
+                    return "; ".join(f"{u['frequency_hz']:.1f} Hz ({u['order_of'] or 'fixed'}, {len(u['runs'])} runs)"
+                                     for u in rep.get(section, [])) or "none"
+
+                fixed = [e for e in hidden.get("effect", []) if e["kind"] == "fixed_line"]
                 rows.append({"dataset": ds, "command": "close-loop", "parameter": "unexplained lines",
-                             "truth": "", "fit": "; ".join(lines) or "none", "seconds": sec})
+                             "truth": "; ".join(f"{e['f0_hz']:g} Hz (fixed)" for e in fixed) or "none",
+                             "fit": lines("unexplained"), "seconds": sec})
+                for section in ("weak_lines", "negative_lines", "coarse_model_lines"):
+                    rows.append({"dataset": ds, "command": "close-loop", "parameter": section.replace("_", " "),
+                                 "truth": "", "fit": lines(section), "seconds": sec})
     table = pd.DataFrame(rows)
     table.to_csv(out / "validation.csv", index=False)
     (out / "validation.md").write_text("# Truth against fit on the shared independent datasets\n\n"

@@ -28,6 +28,9 @@ def register(sub) -> None:
     p.add_argument("--max-effects", type=int, default=d.max_effects, help="effects added at most")
     p.add_argument("--line-strength", type=float, default=d.line_strength_db,
                    help="dB above the model for a residual line to count")
+    p.add_argument("--faithful-segment-links", type=int, default=d.faithful_segment_links,
+                   help="links per segment of the faithful model each residual line is checked against "
+                        "(1: the full chain; no check unless finer than --segment-links)")
     p.add_argument("--restart", action="store_true",
                    help="discard the saved states in OUT and start over (a state of other inputs or settings "
                         "is refused otherwise)")
@@ -51,7 +54,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(CloseLoopConfig(), segment_links=args.segment_links, run_in_s=args.run_in,
                               fit_friction=not args.friction_from_csv, friction_iterations=args.friction_iterations,
                               effect_iterations=args.effect_iterations, max_effects=args.max_effects,
-                              line_strength_db=args.line_strength)
+                              line_strength_db=args.line_strength,
+                              faithful_segment_links=args.faithful_segment_links)
     args.out.mkdir(parents=True, exist_ok=True)
     state = args.out / ".close_loop_state.json"
     if state.exists() and not args.restart:

@@ -35,6 +35,7 @@ weighted bins (Hann-windowed Welch bins are correlated with their neighbours).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -48,10 +49,13 @@ from jaxchain.model import ChainModel
 from jaxchain.params import DriveParams, EffectParams, ParameterSet, ZenerParams, field_floats
 from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset
+from jaxchain.simulate import cached_model
 
-from .close_loop_result import CloseLoopReport
+from .close_loop_residuals import band_misfit, estimation_floor_db, faithful_verdict, line_groups, negative_lines
+from .close_loop_result import CloseLoopReport, KnownTruth
 from .friction import (
     FRICTION_NAMES,
+    STAT_BANDS,
     ModelSpec,
     RailRuns,
     RailSimulator,
@@ -61,7 +65,7 @@ from .friction import (
     grid_search,
     prepare_rail,
 )
-from .run_residuals import LineGroup, attach_companions, find_lines, group_lines, residual_db
+from .run_residuals import LineGroup, residual_db
 from .select import RUN_RULE, SelectionRule, best_accepted, bic, held_out_reasons, spectral_n_eff
 from .spectra import SEGMENT_S, spectral_residuals
 
@@ -114,6 +118,9 @@ class CloseLoopConfig:
     line_strength_db: float = 10.0
     selection: SelectionRule = RUN_RULE
     fit_speed_from_m_s: float = 0.15
+    faithful_segment_links: int = 1
+    """Links per segment of the faithful model that confirms each residual line (1: the full chain);
+    no check when it is not finer than the analysis model."""
 
 
 def candidate_of(name: str, held: dict, evidence: str, score: float, fit_runs=()) -> Candidate:
@@ -192,21 +199,51 @@ class _RunModel:
         return ModelSpec(self.material, self.drive, self.friction[rail], self.effects | extra, fx, names)
 
 
-def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, theta: np.ndarray | None = None):
-    """Simulated PSD (B, F) and weighted RMS dB error per run (B,) of one parameter point."""
-    theta = np.zeros((1, 0)) if theta is None else np.atleast_2d(theta)
-    sim = RailSimulator(model, data, spec, theta)
-    psd = np.asarray(sim.psd(jnp.asarray(theta, jnp.float32)))[0]
+def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, stick_slip: bool = False):
+    """Simulated PSD (B, F) and error per run (B,) of the current parameters: the weighted RMS dB error,
+    or for a stick–slip rail (chaotic records) the RMS dB error of the band levels."""
+    sim = RailSimulator(model, data, spec, np.zeros((1, 0)))
+    psd = np.asarray(sim.psd(jnp.zeros((1, 0), jnp.float32)))[0]
+    if stick_slip:
+        r = sim.statistics_db(psd) - sim.statistics_db(data.psd)
+        return psd, np.sqrt(np.mean(r**2, axis=1))
     return psd, sim.errors_db(psd)
 
 
 def _lines(model_rig, data: RailRuns, psd: np.ndarray, band, strength_db: float) -> list[LineGroup]:
-    resid = residual_db(data.psd, psd, data.noise)
     above = 10 * np.log10(np.maximum(data.psd, 1e-300) / data.noise[:, None])
-    lines = find_lines(data.frequency_Hz, resid, above, [r.run_id for r in data.runs], band,
-                       min_strength_db=strength_db)
-    runs, resolution = {r.run_id: r for r in data.runs}, float(data.frequency_Hz[1])
-    return attach_companions(group_lines(lines, runs, model_rig, resolution), runs, model_rig, resolution)
+    return line_groups(model_rig, data, residual_db(data.psd, psd, data.noise), above, band, strength_db)
+
+
+class _Faithful:
+    """The faithful (full-chain) model's verdict on residual lines, its spectra simulated once per run and
+    current model (:func:`fitting.close_loop_residuals.faithful_verdict`)."""
+
+    def __init__(self, model: ChainModel | None):
+        self.model, self.seconds = model, 0.0
+        self.cache: dict[str, dict[str, np.ndarray]] = {}
+
+    def filter(self, data: RailRuns, current: _RunModel, groups: list[LineGroup]) -> tuple[list, list]:
+        """(groups that survive, records of those that do not); all survive without a faithful model."""
+        if self.model is None or not groups:
+            return groups, []
+        t0 = time.perf_counter()
+        tag = (data.rail, sorted(current.effects), field_floats(current.effect_params), current.friction[data.rail])
+        known = self.cache.setdefault(json.dumps(tag), {})
+        want = {rid for g in groups for rid in g.run_ids} - set(known)
+        if want:
+            sub = data.subset(np.array([r.run_id in want for r in data.runs]))
+            psd = _psd_and_errors(self.model, sub, current.spec(data.rail))[0]
+            known.update({r.run_id: p for r, p in zip(sub.runs, psd)})
+        kept, dropped = [], []
+        for g in groups:
+            verdict = faithful_verdict(g, data, known)
+            if verdict["survives"]:
+                kept.append(g)
+            else:
+                dropped.append(g.to_json() | {"above_faithful_db": verdict["above_faithful_db"]})
+        self.seconds += time.perf_counter() - t0
+        return kept, dropped
 
 
 def _harmonic_excess(data: RailRuns, psd: np.ndarray, pitch_m: float, band) -> dict[str, float]:
@@ -234,7 +271,7 @@ def _low_speed_excess(data: RailRuns, psd: np.ndarray) -> dict[str, float]:
 
 def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: CloseLoopConfig | None = None, *,
                state_dir: Path | None = None, restart: bool = False, progress: bool = True,
-               log=print) -> CloseLoopReport:
+               log=print, truth: KnownTruth | None = None) -> CloseLoopReport:
     """Fit, diagnose, extend and refit; returns the report (``report.json``'s content plus figure data).
 
     Args:
@@ -248,6 +285,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             material and friction fits beside it.  A state of other inputs or settings is
             refused (:class:`jaxchain.resume.StaleStateError`, naming what differs).
         restart: discard the saved states and start over.
+        truth: the parameters the data were made with, where known (virtual rigs): the report then
+            gives, per run, the truth's own error against the records (at ``model``'s fidelity).
     """
     cfg = config or CloseLoopConfig()
     options = {"config": dataclasses.asdict(cfg), "segments": model.segments, "material": field_floats(pset.material),
@@ -283,6 +322,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         report.baseline["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
         report.final["hysteresis_rmse_N"] = mat["final_rmse_N"]
         _record_decisions(report, mat["decisions"])
+        report.material_residual = mat.get("residual", {})
         for e in report.effects:  # the final model's values (a later effect refits the earlier ones)
             e["params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields({e["name"]})}
     report.fitted["material"] = {k: float(v) for k, v in material.to_paper_units().items()}
@@ -316,18 +356,16 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
 
     # 3. baseline residual
     def evaluate(m: _RunModel):
-        out = {}
-        for rail in rails:
-            out[rail] = _psd_and_errors(model, data[rail], m.spec(rail))
-        return out
+        return {rail: _psd_and_errors(model, data[rail], m.spec(rail), rail not in steady) for rail in rails}
 
     t0 = time.perf_counter()
     base_eval = evaluate(current)
-    errors_before = np.concatenate([base_eval[r][1] for r in rails])
-    report.baseline["spectral_error_db"] = float(np.sqrt(np.mean(errors_before**2)))
+    _record_errors(report.baseline, base_eval, steady)
     report.per_run_before_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, base_eval[r][1])}
     report.residual_before = {r: base_eval[r][0] for r in rails}
     timings["baseline_s"] = timings.get("baseline_s", 0.0) + time.perf_counter() - t0
+    faithful = _Faithful(_faithful_model(dataset, model, cfg))
+    coarse: dict[str, dict] = {}  # the lines the faithful model does not confirm, by frequency
 
     # 4. candidates, one effect after another; a round's candidates are saved before they are fitted,
     # so an interrupted round resumes with the same candidates and skips the ones already decided
@@ -345,7 +383,10 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             slow: dict[str, float] = {}
             harmonics: dict[str, float] = {}
             for rail in steady:
-                groups += _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db)
+                found_here, dropped = faithful.filter(data[rail], current, _lines(
+                    dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db))
+                groups += found_here
+                coarse |= {f"{d['frequency_hz']:.2f}": d for d in dropped}
                 slow |= _low_speed_excess(data[rail], evals[rail][0])
                 harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
             runs = {r.run_id: r for r in dataset.runs}
@@ -382,19 +423,24 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     timings["effects_s"] = timings.get("effects_s", 0.0) + time.perf_counter() - t0
     state["timings"] = timings
 
-    # 5. final errors and what stays unexplained
-    seen: dict[tuple, LineGroup] = {}
+    # 5. final errors and every residual the final model leaves
     _record_decisions(report, decisions)
-    errors_after = np.concatenate([evals[r][1] for r in rails])
-    report.final["spectral_error_db"] = float(np.sqrt(np.mean(errors_after**2)))
+    _record_errors(report.final, evals, steady)
     report.per_run_after_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, evals[r][1])}
     report.residual_after = {r: evals[r][0] for r in rails}
+    rank = lambda g: -g.strength_db * len(g.lines)  # noqa: E731
     for rail in steady:
-        for g in _lines(dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db):
-            if g.kind != "single" and g.strength_db >= cfg.line_strength_db:
-                key = (g.kind, g.family, round(g.order or g.frequency_hz, 2))
-                seen.setdefault(key, g)
-    report.unexplained = [g.to_json() for g in sorted(seen.values(), key=lambda g: -g.strength_db * len(g.lines))]
+        kept, dropped = faithful.filter(data[rail], current, _lines(dataset.rig, data[rail], evals[rail][0], cfg.band,
+                                                                   cfg.line_strength_db))
+        coarse |= {f"{d['frequency_hz']:.2f}": d for d in dropped}
+        report.unexplained += [g.to_json() for g in sorted(kept, key=rank) if g.kind != "single"]
+        report.weak_lines += [g.to_json() for g in sorted(kept, key=rank) if g.kind == "single"]
+        report.negative_lines += [g.to_json() for g in sorted(negative_lines(
+            dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db), key=rank)]
+    report.coarse_model_lines = list(coarse.values())
+    report.band_misfit = _band_table(data, base_eval, evals, steady)
+    report.per_run = _per_run_table(dataset, data, base_eval, evals, steady, truth, model)
+    timings["faithful_check_s"] = timings.get("faithful_check_s", 0.0) + faithful.seconds
     report.fitted["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
     report.fitted["effects"] = sorted(current.effects)
     report.fitted["effect_params"] = {k: float(getattr(current.effect_params, k))
@@ -402,6 +448,50 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     report.data = data
     report.timings_s = timings
     return report
+
+
+def _faithful_model(dataset: Dataset, model: ChainModel, cfg: CloseLoopConfig) -> ChainModel | None:
+    """The faithful model of the lines' check, or None where it is not finer than ``model``."""
+    if dataset.rig.links // cfg.faithful_segment_links <= model.segments:
+        return None
+    return cached_model(dataset.rig, cfg.faithful_segment_links)
+
+
+def _record_errors(where: dict, evals: dict, steady: list[str]) -> None:
+    """``spectral_error_db``: weighted RMS dB over the steady rails' runs, bin by bin;
+    ``stick_slip_error_db``: RMS dB of the band levels over the stick–slip rails' runs (None without)."""
+    bins = [e for r in steady for e in evals[r][1]]
+    stats = [e for r in evals if r not in steady for e in evals[r][1]]
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e)))) if e else None  # noqa: E731
+    where["spectral_error_db"], where["stick_slip_error_db"] = rms(bins), rms(stats)
+
+
+def _band_table(data: dict[str, RailRuns], before: dict, after: dict, steady: list[str]) -> list[dict]:
+    """Broadband misfit by band over the steady rails' runs: mean and RMS over runs of the band's mean
+    measured − model level (dB), before and after."""
+    b = np.concatenate([band_misfit(data[r], before[r][0]) for r in steady]) if steady else np.zeros((0, 0))
+    a = np.concatenate([band_misfit(data[r], after[r][0]) for r in steady]) if steady else np.zeros((0, 0))
+    return [{"band_Hz": [lo, hi], "mean_before_db": float(b[:, j].mean()), "rms_before_db": float(np.sqrt(np.mean(
+        b[:, j] ** 2))), "mean_after_db": float(a[:, j].mean()), "rms_after_db": float(np.sqrt(np.mean(a[:, j] ** 2)))}
+            for j, (lo, hi) in enumerate(STAT_BANDS)] if steady else []
+
+
+def _per_run_table(dataset: Dataset, data: dict[str, RailRuns], before: dict, after: dict, steady: list[str],
+                   truth: KnownTruth | None, model: ChainModel) -> list[dict]:
+    """Per run: the error's kind (bins, or band levels for stick–slip), before and after, the estimation
+    floor (what a perfect model would make) and, where the truth is known, the truth's own error."""
+    out = []
+    for rail, d in data.items():
+        floor = estimation_floor_db(d, dataset.rig.sample_rate_hz) if rail in steady else None
+        own = None
+        if truth is not None:
+            spec = ModelSpec(truth.material, truth.drive, truth.friction[rail], truth.effects, truth.effect_params, ())
+            own = _psd_and_errors(model, d, spec, rail not in steady)[1]
+        for i, run in enumerate(d.runs):
+            out.append({"run": run.run_id, "rail": rail, "error": "bins" if rail in steady else "band levels",
+                        "before_db": float(before[rail][1][i]), "after_db": float(after[rail][1][i]),
+                        "estimation_floor_db": floor, "truth_db": None if own is None else float(own[i])})
+    return out
 
 
 def _extended(m: _RunModel, decision: dict) -> _RunModel:
@@ -423,8 +513,11 @@ def _record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
     """Add each effect's last decision to the report's ``effects`` (added) or ``rejected``."""
     last = {d["name"]: d for d in decisions}
     for d in last.values():
-        (report.effects if d["accepted"] else report.rejected).append(
-            {k: d[k] for k in ("name", "params", "evidence", "criterion_gain")})
+        entry = {k: d[k] for k in ("name", "params", "evidence", "criterion_gain")}
+        entry |= {k: d[k] for k in ("fitted_runs", "held_out_runs", "predicted_lines") if k in d}
+        if d.get("std_SI"):
+            entry["pm_2sigma"] = {k: 2.0 * v for k, v in d["std_SI"].items()}
+        (report.effects if d["accepted"] else report.rejected).append(entry)
 
 
 def _material_json(diag) -> dict:
@@ -433,7 +526,19 @@ def _material_json(diag) -> dict:
             "effect_params_SI": field_floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
             "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
             "decisions": [{"name": d.name, "params": d.params, "evidence": d.evidence,
-                           "criterion_gain": d.criterion_gain, "accepted": d.accepted} for d in diag.decisions]}
+                           "criterion_gain": d.criterion_gain, "accepted": d.accepted} for d in diag.decisions],
+            "residual": material_residual_json(diag.after)}
+
+
+def material_residual_json(analysis) -> dict:
+    """The final material model's residual (a :class:`fitting.material.ResidualAnalysis`) as the report's
+    section: RMSE against the noise, how much of it is structure, the pooled signature statistics,
+    and the tables by rate, branch and drift (records)."""
+    return {"rmse_N": float(analysis.rmse_N), "noise_N": float(analysis.noise_N),
+            "structure_score": float(analysis.structure_score),
+            "statistics": {k: float(v) for k, v in analysis.statistics.items()},
+            "by_rate": analysis.by_rate.to_dict("records"), "by_branch": analysis.by_branch.to_dict("records"),
+            "drift": analysis.drift.to_dict("records"), "per_test": analysis.per_test.to_dict("records")}
 
 
 def _effect_fields(effects) -> list[str]:
@@ -446,17 +551,16 @@ def split_runs(d: RailRuns, cand: Candidate, fit_speed_from_m_s: float) -> tuple
     """(fitted, held out) masks (B,) of a rail's runs for a candidate.
 
     Fitted: its evidence runs (every run when it names none) that the speed rule admits (at or
-    above ``fit_speed_from_m_s``; at or below for a slow-run candidate), or all its evidence runs
-    when the rule admits none. Held out: every other run (for a slow-run candidate, every other
-    slow run: the effect acts there). When that leaves none, the fitted runs at the middle one of
-    their speeds are held out instead (one fold of leave-one-speed-out).
+    above ``fit_speed_from_m_s``; at or below for a slow-run candidate) — none when the rule admits
+    none of them: evidence only in slow runs, which may be stick–slip, is no ground to fit a line
+    or a meshing term on. Held out: every other run (for a slow-run candidate, every other slow
+    run: the effect acts there). When that leaves none, the fitted runs at the middle one of their
+    speeds are held out instead (one fold of leave-one-speed-out).
     """
     speed = np.array([r.speed_m_s for r in d.runs])
     admitted = speed <= fit_speed_from_m_s if cand.slow_runs else speed >= fit_speed_from_m_s
     seen = np.array([r.run_id in cand.fit_runs for r in d.runs]) if cand.fit_runs else np.ones(len(speed), bool)
     fit = seen & admitted
-    if not fit.any():
-        fit = seen if seen.any() else admitted
     held = ~fit & admitted if cand.slow_runs else ~fit
     if not held.any():
         speeds = np.unique(speed[fit])
@@ -546,7 +650,9 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
         fitted[rail], std[rail], splits[rail] = theta, sd, (fit, held)
     if not fitted:
         return {"name": cand.name, "params": {}, "params_SI": {}, "std_SI": {}, "accepted": False,
-                "criterion_gain": 0.0, "evidence": f"{cand.evidence}; no steady run to fit it on — not added"}
+                "criterion_gain": 0.0,
+                "evidence": f"{cand.evidence}; none of its runs is one to fit it on (a steady-sliding run at or "
+                            f"{'below' if cand.slow_runs else 'above'} {cfg.fit_speed_from_m_s:g} m/s) — not added"}
     # one parameter set for all rails: the rail with most fitted runs decides (effects are of the drive and chain)
     rail = max(fitted, key=lambda r: int(splits[r][0].sum()))
     values = dict(zip(cand.unknowns, (float(x) for x in fitted[rail]))) | cand.held

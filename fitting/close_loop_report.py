@@ -23,7 +23,8 @@ def residual_figure(report: CloseLoopReport):
     import matplotlib.pyplot as plt
 
     data = report.data
-    rows = [(rail, i) for rail in sorted(data) if rail in report.residual_before
+    chaotic = {r["rail"] for r in report.per_run if r["error"] != "bins"}  # their statistics are in the error
+    rows = [(rail, i) for rail in sorted(data) if rail in report.residual_before and rail not in chaotic
             for i in range(len(data[rail].runs))]
     cols = 3
     nrows = -(-len(rows) // cols)
@@ -48,40 +49,71 @@ def _fmt(x, unit=""):
     return "—" if x is None else f"{x:.3g}{unit}"
 
 
+def _line(u: dict) -> str:
+    how = (f"order {u['order']:.3f} of the {u['order_of']} frequency" if u["order_locked"]
+           else "fixed in Hz, not locked to any order" if len(u["runs"]) >= 3 else "in too few runs to follow")
+    with_ = "".join(f"; with its {c['relation']} at {c['frequency_hz']:.2f} Hz ({len(c['runs'])} run(s))"
+                    for c in u.get("companions", []))
+    return (f"- line at {u['frequency_hz']:.2f} Hz (median), {how}, {u['strength_db']:.1f} dB, "
+            f"in {len(u['runs'])} run(s): {', '.join(u['runs'])}{with_}")
+
+
+def _effect(e: dict) -> str:
+    sigma = e.get("pm_2sigma", {})
+    params = ", ".join(f"{k} = {v:.4g}" + (f" ± {sigma[k]:.2g}" if k in sigma else "") for k, v in e["params"].items())
+    return f"**{e['name']}** ({params}; criterion gain {e['criterion_gain']:.1f}). {e['evidence']}"
+
+
 def report_markdown(report: CloseLoopReport, figure: str | None, material_figures: tuple[str, ...] = ()) -> str:
     b, f = report.baseline, report.final
     lines = [f"# close-loop report: {report.dataset}", "",
              "| | base model | extended model |", "|---|---|---|",
              f"| hysteresis RMSE (N) | {_fmt(b['hysteresis_rmse_N'])} | {_fmt(f['hysteresis_rmse_N'])} |",
-             f"| spectral error (dB, weighted RMS over all runs) | {_fmt(b['spectral_error_db'])} | "
-             f"{_fmt(f['spectral_error_db'])} |", ""]
+             f"| spectral error (dB, weighted RMS over the steady-sliding runs) | {_fmt(b['spectral_error_db'])} | "
+             f"{_fmt(f['spectral_error_db'])} |"]
+    if b.get("stick_slip_error_db") is not None:
+        lines += [f"| band-level error of the stick–slip runs (dB RMS) | {_fmt(b['stick_slip_error_db'])} | "
+                  f"{_fmt(f['stick_slip_error_db'])} |"]
+    lines += [""]
     if report.timings_s:
         lines += ["Time per phase: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s"
                                                  for k, v in report.timings_s.items()), ""]
-    lines += ["## Effects added", ""]
+    lines += ["## Effects added", "", "Parameters with ±2σ where the fit gives it.", ""]
     if not report.effects:
         lines += ["None: no candidate explained the residual by the criterion.", ""]
-    for e in report.effects:
-        params = ", ".join(f"{k} = {v:.4g}" for k, v in e["params"].items())
-        lines += [f"**{e['name']}** ({params}; criterion gain {e['criterion_gain']:.1f}). {e['evidence']}", ""]
+    lines += [x for e in report.effects for x in (_effect(e), "")]
     if report.rejected:
-        lines += ["## Candidates not added", ""]
-        for e in report.rejected:
-            lines += [f"**{e['name']}** (criterion gain {e['criterion_gain']:.1f}). {e['evidence']}", ""]
-    lines += ["## Unexplained", ""]
-    if not report.unexplained:
-        lines += ["No line stands out of the final model's residual.", ""]
-    for u in report.unexplained:
-        how = (f"order {u['order']:.3f} of the {u['order_of']} frequency" if u["order_locked"]
-               else "fixed in Hz, not locked to any order")
-        lines += [f"- line at {u['frequency_hz']:.2f} Hz (median), {how}, {u['strength_db']:.1f} dB above the model, "
-                  f"in {len(u['runs'])} runs: {', '.join(u['runs'])}"]
-    lines += [""]
-    if report.per_run_before_db:
-        lines += ["## Spectral error per run (dB)", "", "| run | before | after |", "|---|---|---|"]
-        for rid, e0 in report.per_run_before_db.items():
-            lines += [f"| {rid} | {e0:.2f} | {report.per_run_after_db[rid]:.2f} |"]
-        lines += [""]
+        lines += ["## Candidates not added", ""] + [x for e in report.rejected for x in (_effect(e), "")]
+    sections = (("Unexplained", report.unexplained, "No line stands out of the final model's residual in 3 runs."),
+                ("Lines seen in fewer than 3 runs", report.weak_lines, "None."),
+                ("Negative lines (model above the data)", report.negative_lines, "None."),
+                ("Lines of the reduced model alone (not in the faithful model's residual)", report.coarse_model_lines,
+                 "None (or no faithful model was finer than the analysis)."))
+    for title, items, empty in sections:
+        lines += [f"## {title}", ""] + ([_line(u) for u in items] or [empty]) + [""]
+    if report.band_misfit:
+        lines += ["## Broadband misfit by band (measured − model, dB, over the steady runs)", "",
+                  "| band (Hz) | mean before | RMS before | mean after | RMS after |", "|---|---|---|---|---|"]
+        lines += [f"| {m['band_Hz'][0]:g}–{m['band_Hz'][1]:g} | {m['mean_before_db']:+.2f} | {m['rms_before_db']:.2f} "
+                  f"| {m['mean_after_db']:+.2f} | {m['rms_after_db']:.2f} |" for m in report.band_misfit] + [""]
+    lines += ["## Material residual", ""]
+    m = report.material_residual
+    if m:
+        lines += [f"RMSE {m['rmse_N']:.3g} N against {m['noise_N']:.3g} N of noise (structure score "
+                  f"{m['structure_score']:.2f}); signature statistics: "
+                  + ", ".join(f"{k} {v:.3g}" for k, v in m["statistics"].items()), "",
+                  "| rate (mm/s) | RMSE (N) | mean (N) | loading − unloading (N) |", "|---|---|---|---|"]
+        lines += [f"| {r['rate_mm_s']:g} | {r['rmse_N']:.3g} | {r['mean_N']:+.3g} | {r['asymmetry_N']:+.3g} |"
+                  for r in m["by_rate"]] + [""]
+    else:
+        lines += ["No hysteresis tests in the dataset.", ""]
+    if report.per_run:
+        lines += ["## Error per run (dB)", "",
+                  "Steady-sliding runs: weighted RMS over the bins; stick–slip runs: RMS of the band levels. "
+                  "Estimation floor: a perfect model's error from the Welch estimate's scatter alone.", "",
+                  "| run | error | before | after | estimation floor | truth's own |", "|---|---|---|---|---|---|"]
+        lines += [f"| {r['run']} | {r['error']} | {r['before_db']:.2f} | {r['after_db']:.2f} | "
+                  f"{_fmt(r['estimation_floor_db'])} | {_fmt(r['truth_db'])} |" for r in report.per_run] + [""]
     if figure:
         lines += ["## Residual spectra before and after", "", f"![residual spectra]({figure})", ""]
     if material_figures:

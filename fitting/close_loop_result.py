@@ -6,7 +6,26 @@ import dataclasses
 
 import numpy as np
 
+from jaxchain.params import DriveParams, EffectParams, ZenerParams
+
 from .friction import RailRuns
+
+
+@dataclasses.dataclass(frozen=True)
+class KnownTruth:
+    """The parameters a dataset was made with, where they are known (a virtual rig): the report then
+    gives each run's error of the truth itself against the noisy records.
+
+    Attributes:
+        material, drive: SI; friction: (μ0, G, H) per rail; effects with effect_params: the
+            switched-on model extensions.
+    """
+
+    material: ZenerParams
+    drive: DriveParams
+    friction: dict[str, tuple[float, float, float]]
+    effects: frozenset[str] = frozenset()
+    effect_params: EffectParams = EffectParams()
 
 
 @dataclasses.dataclass
@@ -18,12 +37,27 @@ class CloseLoopReport:
         baseline, final: ``hysteresis_rmse_N`` and ``spectral_error_db`` of the base and the
             extended model (``None`` where the dataset has no hysteresis tests or no runs).
         effects: the added effects, each ``name``, ``params`` (SI, fields of EffectParams),
-            ``evidence``, ``criterion_gain`` (the BIC gain, :mod:`fitting.select`).
+            ``pm_2sigma`` (±2σ of the fitted ones, where the fit gives it), ``evidence``,
+            ``criterion_gain`` (the BIC gain, :mod:`fitting.select`; for run effects on the held-out
+            runs), and for run effects ``fitted_runs``/``held_out_runs`` (runs, n_eff, BIC gain,
+            error before and after) and ``predicted_lines``.
         rejected: the candidates not added, in the same form.
-        unexplained: the residual lines no effect explains (:meth:`fitting.run_residuals.LineGroup.to_json`).
+        unexplained: the residual lines no effect explains, seen in ≥ 3 runs
+            (:meth:`fitting.run_residuals.LineGroup.to_json`, with their harmonics and sidebands).
+        weak_lines: the residual lines seen in fewer than 3 runs (or only in runs that cannot tell
+            an order from a fixed line).
+        negative_lines: lines the model has and the data lack (model above measured).
+        coarse_model_lines: lines of the reduced model's residual that the faithful model does not
+            show (its own error, not the rig's), with the level above the faithful model per run.
+        band_misfit: broadband measured − model level per band (mean and RMS over the steady runs).
+        material_residual: what the material phase leaves: RMSE against the noise and its signature
+            (per rate, force level, cycle, branch, drift; :class:`fitting.material.ResidualAnalysis`).
+        per_run: per run its error's kind (``bins``; ``band levels`` on stick–slip rails), before and
+            after, the estimation floor (a perfect model's error from the Welch scatter alone) and
+            the truth's own error where the truth is known.
         fitted: the final model: ``material`` (paper units), ``effects``, ``effect_params`` (SI)
             and ``friction`` per rail.
-        per_run_before_db, per_run_after_db: the weighted RMS dB error of every run.
+        per_run_before_db, per_run_after_db: the error of every run (dB; see ``per_run``).
         timings_s: wall time per phase.
         data: the prepared runs per rail, residual_before, residual_after: the simulated PSD per
             rail (B, F) of the base and the final model — for the figures, not in report.json.
@@ -37,6 +71,12 @@ class CloseLoopReport:
     effects: list[dict] = dataclasses.field(default_factory=list)
     rejected: list[dict] = dataclasses.field(default_factory=list)
     unexplained: list[dict] = dataclasses.field(default_factory=list)
+    weak_lines: list[dict] = dataclasses.field(default_factory=list)
+    negative_lines: list[dict] = dataclasses.field(default_factory=list)
+    coarse_model_lines: list[dict] = dataclasses.field(default_factory=list)
+    band_misfit: list[dict] = dataclasses.field(default_factory=list)
+    material_residual: dict = dataclasses.field(default_factory=dict)
+    per_run: list[dict] = dataclasses.field(default_factory=list)
     fitted: dict = dataclasses.field(default_factory=dict)
     per_run_before_db: dict[str, float] = dataclasses.field(default_factory=dict)
     per_run_after_db: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -46,10 +86,11 @@ class CloseLoopReport:
     residual_after: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
-        """report.json: the report as issue 6 specifies it, plus rejected candidates, per-run errors
-        (when there are runs) and phase times."""
+        """report.json: the report as issue 6 specifies it, plus rejected candidates, every residual
+        section, per-run errors (when there are runs) and phase times."""
         out = {k: getattr(self, k) for k in ("dataset", "baseline", "effects", "unexplained", "final", "fitted",
-                                              "rejected")}
+                                              "rejected", "weak_lines", "negative_lines", "coarse_model_lines",
+                                              "band_misfit", "material_residual", "per_run")}
         if self.per_run_before_db:
             out |= {"per_run_before_db": self.per_run_before_db, "per_run_after_db": self.per_run_after_db}
         return out | {"timings_s": self.timings_s}
