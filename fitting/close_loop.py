@@ -630,9 +630,9 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
     model starts afresh.
     """
     segment = int(round(SEGMENT_S * model.rig.sample_rate_hz))
-    fitted, std, splits = {}, {}, {}
-    for rail in steady:
-        fit, held = split_runs(data[rail], cand, cfg.fit_speed_from_m_s)
+    splits = {rail: split_runs(data[rail], cand, cfg.fit_speed_from_m_s) for rail in steady}
+    fitted, std = {}, {}
+    for rail, (fit, _) in splits.items():
         if not fit.any():
             continue
         d = data[rail].subset(fit)
@@ -647,7 +647,7 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
             res = descend(sim, cand.starts, iterations=cfg.effect_iterations, state=state, key=key,
                           progress=progress, label=label)
             theta, sd = res.theta, np.sqrt(np.clip(np.diag(res.cov), 0.0, None))
-        fitted[rail], std[rail], splits[rail] = theta, sd, (fit, held)
+        fitted[rail], std[rail] = theta, sd
     if not fitted:
         return {"name": cand.name, "params": {}, "params_SI": {}, "std_SI": {}, "accepted": False,
                 "criterion_gain": 0.0,
@@ -660,7 +660,7 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
     k = len(cand.unknowns) + len(cand.held)
     sums = {"fit": np.zeros(6), "held": np.zeros(6)}  # rss0, rss1, n_eff, Σe0², Σe1², runs
     lines = []
-    for r in fitted:
+    for r in steady:  # judged on every steady rail, the rails it was not fitted on included
         sim = RailSimulator(model, data[r], current.spec(r, cand.unknowns, frozenset({cand.name}), cand.held),
                             np.stack([theta * 3.0, theta / 3.0]))
         psd = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]

@@ -97,7 +97,10 @@ class LineGroup:
 
     def describe(self) -> str:
         where = ", ".join(f"{line.run_id} {line.frequency_hz:.2f} Hz" for line in self.lines)
-        with_ = "".join(f"; with its {rel} ({len(g.lines)} run(s))" for rel, g in self.companions)
+        runs: dict[str, int] = {}
+        for rel, g in self.companions:
+            runs[rel] = runs.get(rel, 0) + len(g.lines)
+        with_ = "".join(f"; with its {rel} ({n} run(s))" for rel, n in runs.items())
         if self.kind == "order":
             frac = f" = {self.fraction}" if self.fraction else ""
             return (f"line at order {self.order:.3f}{frac} of the {self.family} frequency, "

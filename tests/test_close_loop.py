@@ -1,111 +1,142 @@
-"""Loop closing on virtual-rig data with an undeclared effect in it (reduced model, short records).
+"""Loop closing on independent virtual-rig data with an undeclared effect in it.
 
-Each dataset is made by the project's simulator with one catalog effect (or
-none, or one outside the catalog) switched on and sensor noise added; nothing
-in the files says what is in it. The noise-floor error is the spectral error
-the true model itself makes against the noisy records.
+The data are made *finer* than the analysis — K = 5 links per segment and half
+the default time step, analysed at K = 10 — so they are no inverse crime: the
+analysis model has its own reduction error, as on a real rig. The effect
+parameters are drawn at random (seeded) away from every LM start and grid
+point of the fitters. Nothing in the files says what is in the data. The
+truth's own error is the spectral error of the true parameters (at the
+analysis fidelity) against the noisy records, from the report
+(``KnownTruth``). The cases not marked ``slow`` are CI's short set; the
+acceptance-rejection test is in tests/test_close_loop_selection.py.
 """
 
 import dataclasses
 import json
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fitting.close_loop import CloseLoopConfig, close_loop
 from fitting.close_loop_report import write_report
-from fitting.friction import ModelSpec, RailSimulator, friction_csv_start, prepare_rail
+from fitting.close_loop_result import KnownTruth
+from fitting.friction import friction_csv_start
 from fitting.virtual_rig import run_id, write_virtual_dataset, write_virtual_hysteresis
 from jaxchain import build_model, load_dataset, load_params
 from jaxchain.effects import EFFECT_FIELDS
 from jaxchain.params import EffectParams, ZenerParams
 from jaxchain.rig import Run
 
-K = 10
+K, K_DATA, DT_FACTOR = 10, 5, 0.5
 RUN_IN_S = 5.0
-CFG = CloseLoopConfig(segment_links=K, run_in_s=RUN_IN_S, fit_friction=False, effect_iterations=3)
+CFG = CloseLoopConfig(segment_links=K, run_in_s=RUN_IN_S, fit_friction=False, effect_iterations=3,
+                      faithful_segment_links=K_DATA)
 FAST = [(0.15, 50.0, 12), (0.22, 10.0, 12), (0.30, 50.0, 12), (0.22, 50.0, 8)]
 SLOW = [(0.02, 10.0, 12), (0.04, 10.0, 12), (0.06, 50.0, 12), (0.08, 50.0, 12)]
 
+_rng = np.random.default_rng(20261215)
+
+
+def _draw(lo, hi, log=False):
+    """One value in [lo, hi] — each range lies between the fitters' starts and grid points, ≥ 25 % from them."""
+    return float(np.exp(_rng.uniform(np.log(lo), np.log(hi))) if log else _rng.uniform(lo, hi))
+
+
+# starts: ripple 0.001/0.003/0.01/0.03, pitch 1e-5…3e-4, impact 0.3…30; the stribeck grid: dμ in steps
+# of 0.033 from 0, v_s in steps of 0.015 from 0.005
+RIPPLE = EffectParams(ripple_amplitude=_draw(0.0045, 0.0075, log=True), ripple_ratio=_draw(15.3, 19.6))
+PITCH = EffectParams(pitch_deviation_m=_draw(4.0e-4, 7.0e-4, log=True), pitch_cavities=float(_rng.integers(3, 6)))
 CASES = {
-    "drive_ripple": ({"drive_ripple"}, EffectParams(ripple_amplitude=0.01, ripple_ratio=17.25), FAST),
-    "pitch_pattern": ({"pitch_pattern"}, EffectParams(pitch_deviation_m=5e-4, pitch_cavities=3.0), FAST),
-    "meshing_impact": ({"meshing_impact"}, EffectParams(impact_N_s_per_m_s=20.0), FAST),
-    "stribeck": ({"stribeck"}, EffectParams(stribeck_dmu=0.08, stribeck_v_s_m_s=0.035), SLOW),
+    "drive_ripple": ({"drive_ripple"}, RIPPLE, FAST),
+    "pitch_pattern": ({"pitch_pattern"}, PITCH, FAST),
+    "meshing_impact": ({"meshing_impact"}, EffectParams(impact_N_s_per_m_s=_draw(14.0, 22.0)), FAST),
+    "stribeck": ({"stribeck"}, EffectParams(stribeck_dmu=_draw(0.074, 0.092), stribeck_v_s_m_s=_draw(0.024, 0.031)),
+                 SLOW),
 }
 FITTED = {"drive_ripple": ("ripple_amplitude", "ripple_ratio"), "pitch_pattern": ("pitch_deviation_m",),
           "meshing_impact": ("impact_N_s_per_m_s",), "stribeck": ("stribeck_dmu", "stribeck_v_s_m_s")}
-
+SLOW_CASES = {"pitch_pattern", "meshing_impact", "stribeck"}
 
 _MADE: dict = {}
 
 
 def _dataset(tmp_path_factory, name, effects, fx, runs):
-    """The virtual dataset of a case, made once per test session."""
+    """The virtual dataset of a case (finer than the analysis), made once per test session."""
     if name not in _MADE:
         runs = [Run(run_id(v, m, "A", z), v, m, "A", z) for v, m, z in runs]
         path = write_virtual_dataset(tmp_path_factory.mktemp(name) / "ds", load_params(), runs, duration_s=14.0,
-                                     segment_links=K, seed=7, effects=frozenset(effects), effect_params=fx)
+                                     segment_links=K_DATA, dt_factor=DT_FACTOR, seed=7, effects=frozenset(effects),
+                                     effect_params=fx)
         _MADE[name] = load_dataset(path)
     return _MADE[name]
 
 
-def _noise_floor_error(ds, effects, fx) -> float:
-    """Weighted RMS dB error of the true model (with its effects) against the noisy records."""
-    data = prepare_rail(ds, "A", RUN_IN_S, CFG.band)
+def _close_loop(ds, tmp_path, effects=frozenset(), fx=EffectParams()):
+    """The report of a close loop saving its state in tmp_path (resuming from what is there), with the truth
+    the data were made with (friction as friction.csv reports it: the virtual rig's own, undrifted)."""
     pset = load_params()
-    spec = ModelSpec(pset.material, pset.drive, tuple(friction_csv_start(ds, "A")), frozenset(effects), fx, ())
-    sim = RailSimulator(build_model(ds.rig, K), data, spec, np.zeros((1, 0)))
-    e = sim.errors_db(np.asarray(sim.psd(jnp.zeros((1, 0), jnp.float32)))[0])
-    return float(np.sqrt(np.mean(e**2)))
-
-
-def _close_loop(ds, tmp_path):
-    """The report of a close loop saving its state in tmp_path (resuming from what is there)."""
-    rep = close_loop(ds, build_model(ds.rig, K), load_params(), CFG, state_dir=tmp_path, progress=False,
-                     log=lambda m: None)
+    truth = KnownTruth(pset.material, pset.drive, {"A": tuple(friction_csv_start(ds, "A"))}, frozenset(effects), fx)
+    rep = close_loop(ds, build_model(ds.rig, K), pset, CFG, state_dir=tmp_path, progress=False,
+                     log=lambda m: None, truth=truth)
     js, md = write_report(rep, tmp_path)
     doc = json.loads(js.read_text())
-    assert set(doc) >= {"dataset", "baseline", "effects", "unexplained", "final", "fitted"}
+    assert set(doc) >= {"dataset", "baseline", "effects", "unexplained", "final", "fitted", "weak_lines",
+                        "negative_lines", "coarse_model_lines", "band_misfit", "material_residual", "per_run"}
     assert md.read_text().startswith("# close-loop report")
     return doc
+
+
+def _truth_error(doc) -> float:
+    """The truth's own error over the runs the final error covers (RMS of the per-run errors)."""
+    own = [r["truth_db"] for r in doc["per_run"] if r["error"] == "bins"]
+    return float(np.sqrt(np.mean(np.square(own))))
 
 
 _REPORTS: dict = {}
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_CASES else n
+                                  for n in sorted(CASES)])
 def test_names_the_effect_in_the_data(name, tmp_path_factory, tmp_path):
     effects, fx, runs = CASES[name]
     ds = _dataset(tmp_path_factory, name, effects, fx, runs)
-    doc = _REPORTS[name] = _close_loop(ds, tmp_path)
+    doc = _REPORTS[name] = _close_loop(ds, tmp_path, effects, fx)
     assert [e["name"] for e in doc["effects"]] == [name]
     for key in FITTED[name]:
         assert doc["effects"][0]["params"][key] == pytest.approx(getattr(fx, key), rel=0.25), key
-    assert doc["final"]["spectral_error_db"] <= 1.2 * _noise_floor_error(ds, effects, fx)
-    assert doc["final"]["spectral_error_db"] < doc["baseline"]["spectral_error_db"]
+    if name != "stribeck":  # its rail vibrates in stick–slip: its error is the band levels' (no bins)
+        assert doc["final"]["spectral_error_db"] <= 1.2 * _truth_error(doc)
+        assert doc["final"]["spectral_error_db"] < doc["baseline"]["spectral_error_db"]
 
 
 def test_control_dataset_gets_no_effect(tmp_path_factory, tmp_path):
     doc = _close_loop(_dataset(tmp_path_factory, "control", set(), EffectParams(), FAST), tmp_path)
     assert doc["effects"] == []
+    assert doc["unexplained"] == []
     assert doc["final"]["spectral_error_db"] == pytest.approx(doc["baseline"]["spectral_error_db"])
 
 
+FIXED = EffectParams(fixed_ripple_amplitude=_draw(0.008, 0.012), fixed_ripple_hz=37.0)
+"""Outside the catalog, at the issue's 37 Hz: its lower meshing sidebands at 0.30 m/s, z = 12 and at
+0.22 m/s, z = 8 fall on one sprocket order (≈ 37.6 and 37.1), as in the dataset that fooled the close loop."""
+
+
 def test_fixed_frequency_line_is_reported_unexplained(tmp_path_factory, tmp_path):
-    fx = EffectParams(fixed_ripple_amplitude=0.01, fixed_ripple_hz=23.0)
-    doc = _close_loop(_dataset(tmp_path_factory, "fixed", {"fixed_ripple"}, fx, FAST), tmp_path)
+    doc = _close_loop(_dataset(tmp_path_factory, "fixed", {"fixed_ripple"}, FIXED, FAST), tmp_path,
+                      {"fixed_ripple"}, FIXED)
     assert doc["effects"] == []
     line = doc["unexplained"][0]
-    assert line["frequency_hz"] == pytest.approx(23.0, abs=0.25)
+    assert line["frequency_hz"] == pytest.approx(37.0, abs=0.25)
     assert line["order_locked"] is False
+    assert not any(u["order_of"] == "sprocket" for u in doc["unexplained"])  # no sideband posing as a gear stage
 
 
+@pytest.mark.slow
 def test_two_effects_are_found_one_after_another(tmp_path_factory, tmp_path):
-    fx = EffectParams(ripple_amplitude=0.01, ripple_ratio=17.25, pitch_deviation_m=5e-4, pitch_cavities=3.0)
-    doc = _close_loop(_dataset(tmp_path_factory, "two", {"drive_ripple", "pitch_pattern"}, fx, FAST), tmp_path)
-    assert {e["name"] for e in doc["effects"]} == {"drive_ripple", "pitch_pattern"}
+    fx = dataclasses.replace(RIPPLE, pitch_deviation_m=PITCH.pitch_deviation_m, pitch_cavities=PITCH.pitch_cavities)
+    effects = {"drive_ripple", "pitch_pattern"}
+    doc = _close_loop(_dataset(tmp_path_factory, "two", effects, fx, FAST), tmp_path, effects, fx)
+    assert {e["name"] for e in doc["effects"]} == effects
 
 
 MATERIAL_CASES = {

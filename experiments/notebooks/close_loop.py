@@ -18,11 +18,12 @@
 # fits the base model (material from the hysteresis tests, each rail's
 # friction from the runs), follows the lines of the residual spectra across
 # runs of different speed and teeth (locked to the meshing frequency, the
-# sprocket rotation, the chain circulation — or fixed in Hz), ranks the
-# effects of the catalog (`jaxchain.effects`) by the signatures they leave,
-# fits the best candidates through the simulator, and adds one only when a
-# penalised criterion (BIC) and the spectral error both say it explains the
-# residual (docs/close-loop.md).
+# sprocket rotation — or fixed in Hz), ranks the effects of the catalog
+# (`jaxchain.effects`) by the signatures they leave, fits the best
+# candidates through the simulator on the runs that point to them, and adds
+# one only when a penalised criterion (BIC) and the spectral error say it
+# explains the residual on the runs it was not fitted on too
+# (docs/close-loop.md).
 #
 # Size: the default runs `../shared/data/rig-example` (the recommended
 # reduced model, about half an hour on a laptop CPU); `JAXCHAIN_NOTEBOOK_QUICK=1`
