@@ -7,7 +7,7 @@ from pathlib import Path
 from jaxchain.io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 from .close_loop_result import CloseLoopReport
-from .run_residuals import residual_db
+from .run_residuals import companion_summary, residual_db
 
 
 def report_json(report: CloseLoopReport) -> dict:
@@ -52,8 +52,7 @@ def _fmt(x, unit=""):
 def _line(u: dict) -> str:
     how = (f"order {u['order']:.3f} of the {u['order_of']} frequency" if u["order_locked"]
            else "fixed in Hz, not locked to any order" if len(u["runs"]) >= 3 else "in too few runs to follow")
-    with_ = "".join(f"; with its {c['relation']} at {c['frequency_hz']:.2f} Hz ({len(c['runs'])} run(s))"
-                    for c in u.get("companions", []))
+    with_ = companion_summary((c["relation"], c["runs"]) for c in u.get("companions", []))
     return (f"- line at {u['frequency_hz']:.2f} Hz (median), {how}, {u['strength_db']:.1f} dB, "
             f"in {len(u['runs'])} run(s): {', '.join(u['runs'])}{with_}")
 

@@ -97,10 +97,7 @@ class LineGroup:
 
     def describe(self) -> str:
         where = ", ".join(f"{line.run_id} {line.frequency_hz:.2f} Hz" for line in self.lines)
-        runs: dict[str, int] = {}
-        for rel, g in self.companions:
-            runs[rel] = runs.get(rel, 0) + len(g.lines)
-        with_ = "".join(f"; with its {rel} ({n} run(s))" for rel, n in runs.items())
+        with_ = companion_summary((rel, g.run_ids) for rel, g in self.companions)
         if self.kind == "order":
             frac = f" = {self.fraction}" if self.fraction else ""
             return (f"line at order {self.order:.3f}{frac} of the {self.family} frequency, "
@@ -114,6 +111,14 @@ class LineGroup:
                 "strength_db": self.strength_db, "runs": list(self.run_ids),
                 "companions": [{"relation": rel, "frequency_hz": g.frequency_hz, "strength_db": g.strength_db,
                                 "runs": list(g.run_ids)} for rel, g in self.companions]}
+
+
+def companion_summary(companions) -> str:
+    """"; with its f − 1·f_z (3 run(s))…" for (relation, run ids) pairs, one entry per relation."""
+    runs: dict[str, set] = {}
+    for rel, ids in companions:
+        runs.setdefault(rel, set()).update(ids)
+    return "".join(f"; with its {rel} ({len(r)} run(s))" for rel, r in runs.items())
 
 
 def peak_frequency(freq: np.ndarray, level_db: np.ndarray, k: int) -> float:
