@@ -222,9 +222,11 @@ class _Faithful:
     def __init__(self, model: ChainModel | None):
         self.model, self.seconds = model, 0.0
         self.cache: dict[str, dict[str, np.ndarray]] = {}
+        self.margins: dict[int, dict[str, float]] = {}
 
     def filter(self, data: RailRuns, current: _RunModel, groups: list[LineGroup]) -> tuple[list, list]:
-        """(groups that survive, records of those that do not); all survive without a faithful model."""
+        """(groups that survive, records of those that do not), and ``self.margins``: the level above the
+        faithful model per run of each group checked (by id); all survive without a faithful model."""
         if self.model is None or not groups:
             return groups, []
         t0 = time.perf_counter()
@@ -238,6 +240,7 @@ class _Faithful:
         kept, dropped = [], []
         for g in groups:
             verdict = faithful_verdict(g, data, known)
+            self.margins[id(g)] = verdict["above_faithful_db"]
             if verdict["survives"]:
                 kept.append(g)
             else:
@@ -433,8 +436,9 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         kept, dropped = faithful.filter(data[rail], current, _lines(dataset.rig, data[rail], evals[rail][0], cfg.band,
                                                                    cfg.line_strength_db))
         coarse |= {f"{d['frequency_hz']:.2f}": d for d in dropped}
-        report.unexplained += [g.to_json() for g in sorted(kept, key=rank) if g.kind != "single"]
-        report.weak_lines += [g.to_json() for g in sorted(kept, key=rank) if g.kind == "single"]
+        for g in sorted(kept, key=rank):  # with the level above the faithful model, where it was checked
+            j = g.to_json() | ({"above_faithful_db": faithful.margins[id(g)]} if id(g) in faithful.margins else {})
+            (report.weak_lines if g.kind == "single" else report.unexplained).append(j)
         report.negative_lines += [g.to_json() for g in sorted(negative_lines(
             dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db), key=rank)]
     report.coarse_model_lines = list(coarse.values())

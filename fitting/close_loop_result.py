@@ -43,7 +43,8 @@ class CloseLoopReport:
             error before and after) and ``predicted_lines``.
         rejected: the candidates not added, in the same form.
         unexplained: the residual lines no effect explains, seen in ≥ 3 runs
-            (:meth:`fitting.run_residuals.LineGroup.to_json`, with their harmonics and sidebands).
+            (:meth:`fitting.run_residuals.LineGroup.to_json`, with their harmonics and sidebands, and
+            ``above_faithful_db``: the measured level above the faithful model per run).
         weak_lines: the residual lines seen in fewer than 3 runs (or only in runs that cannot tell
             an order from a fixed line).
         negative_lines: lines the model has and the data lack (model above measured).

@@ -80,7 +80,8 @@ def _close_loop(ds, tmp_path, effects=frozenset(), fx=EffectParams()):
     """The report of a close loop saving its state in tmp_path (resuming from what is there), with the truth
     the data were made with (friction as friction.csv reports it: the virtual rig's own, undrifted)."""
     pset = load_params()
-    truth = KnownTruth(pset.material, pset.drive, {"A": tuple(friction_csv_start(ds, "A"))}, frozenset(effects), fx)
+    truth = KnownTruth(pset.material, pset.drive, {"A": tuple(friction_csv_start(ds, "A"))}, frozenset(effects),
+                       fx) if ds.runs else None
     rep = close_loop(ds, build_model(ds.rig, K), pset, CFG, state_dir=tmp_path, progress=False,
                      log=lambda m: None, truth=truth)
     js, md = write_report(rep, tmp_path)
