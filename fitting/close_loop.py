@@ -12,24 +12,29 @@ so an interrupted run resumes where it stopped):
    friction.csv (``fit_friction=False``).
 3. **Residual lines.** Measured minus simulated spectra of the runs on
    steady-sliding rails (stick–slip records are chaotic; their residual says
-   little), their lines followed across runs (:mod:`fitting.run_residuals`).
+   little), their lines followed across runs, harmonics and sidebands kept
+   with their line (:mod:`fitting.run_residuals`), and each line checked
+   against the faithful model (``faithful_segment_links``): what the reduced
+   model alone produces is its own error, reported as such.
 4. **Candidates.** The lines' signatures rank the run-side effects
    (:data:`SIGNATURES`). The top candidates' parameters are fitted by
-   Levenberg–Marquardt through the simulator, from several starts simulated
-   at once; the order-type parameter (gear ratio, cavities) is read off the
-   line and held. An effect is added only if it lowers the BIC by more than
-   ``selection.min_bic_gain`` *and* the spectral error of the runs by
-   ``selection.min_error_drop`` (:data:`fitting.select.RUN_RULE`, the material phase's rule with
-   its own thresholds);
-   then the lines are found again from the extended model and the next effect
-   is sought (effects one after another).
-5. **Report.** The spectral error before and after, the effects with their
-   parameters, evidence and criterion gain, and every remaining line that no
-   effect explains — with its frequency, strength and order behaviour.
+   Levenberg–Marquardt through the simulator on their evidence runs, from
+   several starts simulated at once; the order-type parameter (gear ratio,
+   cavities) is read off the line and held. An effect is added only if it
+   passes :data:`fitting.select.RUN_RULE` on the fitted runs, improves the
+   runs it was not fitted on (BIC gain and error) and every line it predicts
+   is in the data (:func:`judge_candidate`); then the lines are found again
+   from the extended model and the next effect is sought (effects one after
+   another; a deferred candidate is refitted against the extended model).
+5. **Report.** The error before and after (stick–slip rails by their band
+   levels), the effects with their parameters (±2σ), evidence and criterion
+   gain, and every residual the final model leaves
+   (:class:`fitting.close_loop_result.CloseLoopReport`).
 
 BIC of the spectral fit: n_eff·ln(RSS/n_eff) + k·ln(n_eff), RSS the sum of the
-weighted squared dB residuals of the fitted runs and n_eff half the number of
-weighted bins (Hann-windowed Welch bins are correlated with their neighbours).
+weighted squared dB residuals, k the fitted and the held parameters, n_eff
+:func:`fitting.select.spectral_n_eff` (Kish's effective number of the weighted
+bins over the correlation of neighbouring Hann-windowed Welch bins).
 """
 
 from __future__ import annotations
