@@ -171,11 +171,12 @@ def candidates_from_residual(groups: list[LineGroup], runs: dict, low_speed_exce
         elif g.family == "meshing":
             if _order_is_multiple(g.order, 1.0, tol):
                 continue  # the integer harmonics: judged together below
-            for c in range(2, 9):
-                if _order_is_multiple(g.order, 1.0 / c, tol):
-                    offer(candidate_of("pitch_pattern", {"pitch_cavities": float(c)}, g.describe(), score,
-                                       g.run_ids))
-                    break
+            # the cavities whose k/c lies nearest (a low line's tolerance can admit several c)
+            order = g.order
+            fits = [c for c in range(2, 9) if _order_is_multiple(order, 1.0 / c, tol)]
+            if fits:
+                c = min(fits, key=lambda c: abs(order * c - round(order * c)) / c)
+                offer(candidate_of("pitch_pattern", {"pitch_cavities": float(c)}, g.describe(), score, g.run_ids))
     raised = {rid: e for rid, e in harmonic_excess_db.items() if e > min_strength_db / 2}
     if len(raised) >= 2:
         evidence = ("the integer meshing harmonics stand above the model (median over 2·f_z, 3·f_z, …): "
@@ -630,8 +631,10 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
 
     * on the fitted runs, ``cfg.selection`` accepts it (BIC gain and error drop);
     * on the held-out runs, its BIC gain exceeds ``selection.min_bic_gain`` and their error falls;
-    * every line it predicts above the noise floor, in any run, is in the data (:func:`predicted_lines`;
-      not for a slow-run candidate, whose stick–slip runs have no stable lines).
+    * for an effect read off a line (one that holds a ratio or cavities), every line it predicts above
+      the noise floor, in any run, is in the data (:func:`predicted_lines`). A meshing impact raises
+      every harmonic and the slow-run candidate acts on stick–slip runs: their single strongest bin
+      is no line to look for, and the held-out runs judge them.
 
     The BIC counts every parameter the candidate brings (fitted and read off the lines). ``base_psd``:
     the current model's PSD (B, F) of each rail's runs. The fits' progress is kept in ``state``
@@ -678,7 +681,7 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
                 r0, n, e0 = _scores(sim, base_psd[r], keep, cand.slow_runs, segment)
                 r1, _, e1 = _scores(sim, psd, keep, cand.slow_runs, segment)
                 sums[part] += [r0, r1, n, e0**2 * keep.sum(), e1**2 * keep.sum(), keep.sum()]
-        if not cand.slow_runs:
+        if cand.held:  # an effect read off a line predicts that line in every run
             lines += predicted_lines(data[r], base_psd[r], psd)
     out = {}
     for part, (r0, r1, n, s0, s1, b) in sums.items():
