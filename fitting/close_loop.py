@@ -70,7 +70,7 @@ from .friction import (
     grid_search,
     prepare_rail,
 )
-from .run_residuals import LineGroup, residual_db
+from .run_residuals import LineGroup, base_frequencies, residual_db
 from .select import RUN_RULE, SelectionRule, best_accepted, bic, held_out_reasons, spectral_n_eff
 from .spectra import SEGMENT_S, spectral_residuals
 
@@ -561,7 +561,8 @@ def split_runs(d: RailRuns, cand: Candidate, fit_speed_from_m_s: float) -> tuple
     """(fitted, held out) masks (B,) of a rail's runs for a candidate.
 
     Fitted: its evidence runs (every run when it names none) that the speed rule admits (at or
-    above ``fit_speed_from_m_s``; at or below for a slow-run candidate) — none when the rule admits
+    above ``fit_speed_from_m_s``), or for a slow-run candidate every run at or below it (one
+    that does not stick–slip bounds the effect as much as one that does) — none when the rule admits
     none of them: evidence only in slow runs, which may be stick–slip, is no ground to fit a line
     or a meshing term on. Held out: every other run (for a slow-run candidate, every other slow
     run: the effect acts there). When that leaves none, the fitted runs at the middle one of their
@@ -570,7 +571,7 @@ def split_runs(d: RailRuns, cand: Candidate, fit_speed_from_m_s: float) -> tuple
     speed = np.array([r.speed_m_s for r in d.runs])
     admitted = speed <= fit_speed_from_m_s if cand.slow_runs else speed >= fit_speed_from_m_s
     seen = np.array([r.run_id in cand.fit_runs for r in d.runs]) if cand.fit_runs else np.ones(len(speed), bool)
-    fit = seen & admitted
+    fit = admitted if cand.slow_runs else seen & admitted  # a slow run without stick–slip constrains it too
     held = ~fit & admitted if cand.slow_runs else ~fit
     if not held.any():
         speeds = np.unique(speed[fit])
@@ -580,8 +581,14 @@ def split_runs(d: RailRuns, cand: Candidate, fit_speed_from_m_s: float) -> tuple
     return fit, held
 
 
+LINE_HZ = {"drive_ripple": lambda held, base: held["ripple_ratio"] * base["sprocket"],
+           "pitch_pattern": lambda held, base: base["meshing"] / held["pitch_cavities"]}
+"""The frequency of the line an effect read off a line predicts in a run ({family: Hz} of
+:func:`fitting.run_residuals.base_frequencies`), from its held parameters."""
+
+
 def predicted_lines(d: RailRuns, psd_without: np.ndarray, psd_with: np.ndarray, rise_db: float = 6.0,
-                    above_floor_db: float = 6.0) -> list[dict]:
+                    above_floor_db: float = 6.0, at_hz: np.ndarray | None = None) -> list[dict]:
     """The strongest line a candidate adds to each run's model, and whether the data has it.
 
     A run's predicted line is the band bin where the model with the candidate stands highest above the
@@ -591,18 +598,25 @@ def predicted_lines(d: RailRuns, psd_without: np.ndarray, psd_with: np.ndarray, 
 
     Args:
         psd_without, psd_with: simulated PSD (B, F) of the rail's runs.
+        at_hz: (B,) where each run's predicted line is (:data:`LINE_HZ`): the strongest rise within
+            ±1 bin of it, instead of the strongest anywhere (which may be a resonance it excites).
     """
     floor = 10 * np.log10(d.noise)[:, None]
     db0, db1 = 10 * np.log10(psd_without + 10 ** (floor / 10)), 10 * np.log10(psd_with + 10 ** (floor / 10))
     rise = np.where(d.weights > 0, db1 - db0, -np.inf)
     out = []
+    f = d.frequency_Hz
     for i, run in enumerate(d.runs):
-        k = int(np.argmax(rise[i]))
+        if at_hz is None:
+            k = int(np.argmax(rise[i]))
+        else:
+            c = int(np.argmin(np.abs(f - at_hz[i])))
+            k = max(c - 1, 0) + int(np.argmax(rise[i, max(c - 1, 0):c + 2]))
         if rise[i, k] < rise_db or db1[i, k] - floor[i, 0] < above_floor_db:
             continue
         near = slice(max(k - 1, 0), k + 2)
         seen = float(np.max(d.db[i, near] - db0[i, near]))
-        out.append({"run": run.run_id, "frequency_hz": float(d.frequency_Hz[k]), "predicted_db": float(rise[i, k]),
+        out.append({"run": run.run_id, "frequency_hz": float(f[k]), "predicted_db": float(rise[i, k]),
                     "seen_db": seen, "present": bool(seen >= 0.5 * rise[i, k])})
     return out
 
@@ -682,7 +696,10 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
                 r1, _, e1 = _scores(sim, psd, keep, cand.slow_runs, segment)
                 sums[part] += [r0, r1, n, e0**2 * keep.sum(), e1**2 * keep.sum(), keep.sum()]
         if cand.held:  # an effect read off a line predicts that line in every run
-            lines += predicted_lines(data[r], base_psd[r], psd)
+            where = LINE_HZ.get(cand.name)
+            at = None if where is None else np.array([where(cand.held, base_frequencies(run, model.rig))
+                                                      for run in data[r].runs])
+            lines += predicted_lines(data[r], base_psd[r], psd, at_hz=at)
     out = {}
     for part, (r0, r1, n, s0, s1, b) in sums.items():
         gain = bic(r0, max(n, 1.0), 0) - bic(r1, max(n, 1.0), k) if b else float("nan")
