@@ -331,7 +331,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         report.baseline["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
         report.final["hysteresis_rmse_N"] = mat["final_rmse_N"]
         _record_decisions(report, mat["decisions"])
-        report.material_residual = mat.get("residual", {})
+        report.material_residual = mat.get("residual", {}) | {"leftover": mat.get("leftover")}
         for e in report.effects:  # the final model's values (a later effect refits the earlier ones)
             e["params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields({e["name"]})}
     report.fitted["material"] = {k: float(v) for k, v in material.to_paper_units().items()}

@@ -104,6 +104,7 @@ def report_markdown(report: CloseLoopReport, figure: str | None, material_figure
                   "| rate (mm/s) | RMSE (N) | mean (N) | loading − unloading (N) |", "|---|---|---|---|"]
         lines += [f"| {r['rate_mm_s']:g} | {r['rmse_N']:.3g} | {r['mean_N']:+.3g} | {r['asymmetry_N']:+.3g} |"
                   for r in m["by_rate"]] + [""]
+        lines += _leftover_lines(m.get("leftover"))
     else:
         lines += ["No hysteresis tests in the dataset.", ""]
     if report.per_run:
@@ -119,6 +120,20 @@ def report_markdown(report: CloseLoopReport, figure: str | None, material_figure
         lines += ["## Hysteresis residuals before and after", ""]
         lines += [f"![hysteresis residuals]({f})" for f in material_figures] + [""]
     return "\n".join(lines)
+
+
+def _leftover_lines(left: dict | None) -> list[str]:
+    """The leftover material residual beyond the noise (:class:`fitting.material.MaterialLeftover`),
+    with the group of each aspect (rate, level, cycle, branch, drift) that carries most of it."""
+    if not left:
+        return []
+    verdict = "above the noise" if left["above_noise"] else "within the noise"
+    lines = [f"Leftover beyond the noise ({left['model']}): {left['excess_N']:.3g} N ({verdict}).", "",
+             "| aspect | largest group | excess (N) | mean (N) |", "|---|---|---|---|"]
+    for aspect, group in left["largest"].items():
+        row = next(r for r in left["signature"] if r["aspect"] == aspect and str(r["group"]) == group)
+        lines.append(f"| {aspect} | {group} | {row['excess_N']:.3g} | {row['mean_N']:+.3g} |")
+    return lines + [""]
 
 
 def write_report(report: CloseLoopReport, out: Path) -> tuple[Path, Path]:

@@ -179,6 +179,9 @@ def test_names_the_material_effect_in_tensile_tests(name, tmp_path_factory, tmp_
         assert fitted[key] == pytest.approx(getattr(fx, key), rel=0.25), key
     assert doc["final"]["hysteresis_rmse_N"] <= 1.2 * 1.0  # the force noise the data were made with
     assert doc["baseline"]["spectral_error_db"] is None  # no runs in the dataset
+    left = doc["material_residual"]["leftover"]  # the report's leftover section, beyond the data's own noise
+    assert left["excess_N"] >= 0 and not left["above_noise"]  # the effect explains the data to the noise
+    assert "Leftover beyond the noise" in (tmp_path / "report.md").read_text()
 
 
 def test_interrupted_close_loop_resumes_to_the_same_report(tmp_path_factory, tmp_path, monkeypatch):
