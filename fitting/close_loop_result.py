@@ -38,9 +38,10 @@ class CloseLoopReport:
             extended model (``None`` where the dataset has no hysteresis tests or no runs).
         effects: the added effects, each ``name``, ``params`` (SI, fields of EffectParams),
             ``pm_2sigma`` (±2σ of the fitted ones, where the fit gives it), ``evidence``,
-            ``criterion_gain`` (the BIC gain, :mod:`fitting.select`; for run effects on the held-out
-            runs), and for run effects ``fitted_runs``/``held_out_runs`` (runs, n_eff, BIC gain,
-            error before and after) and ``predicted_lines``.
+            ``criterion_gain`` (run effects: the BIC gain on the held-out runs, :mod:`fitting.select`;
+            material effects: the held-out RMSE drop in %, :class:`fitting.select.HeldOutRule`), and for
+            run effects ``fitted_runs``/``held_out_runs`` (runs, n_eff, BIC gain, error before and
+            after) and ``predicted_lines``.
         rejected: the candidates not added, in the same form.
         unexplained: the residual lines no effect explains, seen in ≥ 3 runs
             (:meth:`fitting.run_residuals.LineGroup.to_json`, with their harmonics and sidebands, and

@@ -97,10 +97,6 @@ class SelectionRule:
         return not self.reasons(bic_gain, error_before, error_after)
 
 
-MATERIAL_RULE = SelectionRule(min_bic_gain=10.0, min_error_drop=0.02)
-"""The material phase: the hysteresis RMSE must fall by 2 % (the control without an effect reaches a
-BIC gain of 41–50 with an RMSE drop of 0.8–0.9 %, tests/test_material_effects.py)."""
-
 RUN_RULE = SelectionRule(min_bic_gain=10.0, min_error_drop=0.05)
 """The run-side effects of the close loop: the spectral error of the fitted runs must fall by 5 %."""
 
