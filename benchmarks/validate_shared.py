@@ -61,12 +61,13 @@ def _row(ds, command, name, truth, fit, std=None, seconds=None) -> dict:
             "truth_in_2sigma": covered, "seconds": seconds}
 
 
-def validate(data: Path, out: Path, only: tuple[str, ...]) -> pd.DataFrame:
+def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, ...] | None = None) -> pd.DataFrame:
     rows: list[dict] = []
     times_path = out / "times.json"
     times = json.loads(times_path.read_text()) if times_path.exists() else {}
     with open(out / "validation.log", "a", encoding="utf-8") as log:
-        for ds_dir in sorted(p for p in data.iterdir() if (p / "dataset.toml").exists()):
+        for ds_dir in sorted(p for p in data.iterdir() if (p / "dataset.toml").exists()
+                             and (datasets is None or p.name in datasets)):
             ds = ds_dir.name
             truth = tomllib.loads((ds_dir / "truth.toml").read_text())
             hidden = tomllib.loads((ds_dir / "hidden.toml").read_text()) if (ds_dir / "hidden.toml").exists() else {}
@@ -146,11 +147,12 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--only", nargs="*", choices=COMMANDS, default=list(COMMANDS), help="commands to run")
+    ap.add_argument("--datasets", nargs="*", default=None, help="dataset folder names (default: all)")
     args = ap.parse_args()
     if not args.data.is_dir():
         ap.error(f"--data {args.data}: no such folder (the shared datasets)")
     args.out.mkdir(parents=True, exist_ok=True)
-    table = validate(args.data, args.out, tuple(args.only))
+    table = validate(args.data, args.out, tuple(args.only), None if args.datasets is None else tuple(args.datasets))
     print(table.to_string(index=False))
     print(f"wrote {args.out / 'validation.md'} and {args.out / 'validation.csv'}")
     return 0

@@ -30,7 +30,8 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder (friction_fit.json, figures)")
     p.add_argument("--hysteresis-fit", type=Path, default=None, help="hysteresis_fit.json for the material")
     p.add_argument("--params", type=Path, default=None, help="params.toml for material and drive (default: built-in)")
-    p.add_argument("--segment-links", type=int, default=4, help="links per segment of the model (default 4)")
+    p.add_argument("--segment-links", type=int, default=4,
+                   help="links per segment of the coarse model: start grid and first iterations (default 4)")
     p.add_argument("--rails", nargs="*", default=None, help="rails to fit (default: all)")
     p.add_argument("--run-in", type=float, default=20.0, help="run-in left out of the spectra, s")
     p.add_argument("--starts", type=int, default=5,
@@ -38,7 +39,15 @@ def register(sub) -> None:
     p.add_argument("--descents", type=int, default=1, help="Levenberg–Marquardt descents from the best starts")
     p.add_argument("--fit-speed-from", type=float, default=0.15,
                    help="gradient fit on the runs at this speed and above, m/s (errors reported for all)")
-    p.add_argument("--iterations", type=int, default=5, help="Levenberg–Marquardt iterations")
+    p.add_argument("--iterations", type=int, default=3,
+                   help="Levenberg–Marquardt iterations on the coarse model (--segment-links)")
+    p.add_argument("--fine-segment-links", type=int, default=1,
+                   help="links per segment of the fine model that reports the parameters, at its converged time "
+                        "step (default 1, the full chain; 0: no fine stage, the coarse model reports)")
+    p.add_argument("--fine-iterations", type=int, default=4,
+                   help="iterations on the fine model (one fine Jacobian, then Broyden updates)")
+    p.add_argument("--no-compare", action="store_true",
+                   help="skip the comparison across models and steps at the fitted parameters")
     p.add_argument("--prior-weight", type=float, default=0.0, help="weight of friction.csv as a prior")
     p.add_argument("--restart", action="store_true",
                    help="discard the saved states in OUT and start over (a state of other inputs or settings "
@@ -50,7 +59,7 @@ def _run(args: argparse.Namespace) -> int:
     from jaxchain.devices import ensure_host_devices
 
     ensure_host_devices()  # one JAX CPU device per core, before JAX starts its backend
-    from jaxchain.io import save_figure_atomic, write_json_atomic
+    from jaxchain.io import save_figure_atomic, write_csv_atomic, write_json_atomic
     from jaxchain.params import load_params
     from jaxchain.resume import StaleStateError
     from jaxchain.rig import load_dataset
@@ -62,16 +71,20 @@ def _run(args: argparse.Namespace) -> int:
     pset = load_params(args.params)
     material = material_from_hysteresis_fit(args.hysteresis_fit) if args.hysteresis_fit else pset.material
     model = cached_model(ds.rig, args.segment_links)
+    fine = cached_model(ds.rig, args.fine_segment_links) if args.fine_segment_links else None
     args.out.mkdir(parents=True, exist_ok=True)
     try:
         fit = fit_friction(ds, material, pset.drive, model, rails=args.rails, run_in_s=args.run_in,
                            starts=args.starts, descents=args.descents, iterations=args.iterations,
                            fit_speed_from_m_s=args.fit_speed_from, prior_weight=args.prior_weight,
+                           fine_model=fine, fine_iterations=args.fine_iterations, compare=not args.no_compare,
                            state_dir=args.out, restart=args.restart)
     except StaleStateError as exc:
         print(f"jaxchain fit-friction: error: {exc}", file=sys.stderr)
         return 2
     write_json_atomic(fit.to_json(), args.out / "friction_fit.json")
+    if fit.fidelity is not None:
+        write_csv_atomic(fit.fidelity, args.out / "friction_fidelity.csv")
     fig_s, fig_m = friction_figures(fit, ds)
     save_figure_atomic(fig_s, args.out / "friction_spectra.png")
     save_figure_atomic(fig_m, args.out / "friction_mu.png")
@@ -81,6 +94,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"rail {rail}: μ0 = {r['mu0']:.4f} ± {r['std']['mu0']:.4f}, G = {r['G_s_per_m']:.4f} ± "
               f"{r['std']['G_s_per_m']:.4f} s/m, H = {r['H_m_per_N']:.3g} m/N  "
               f"({r['method']}, {fit.seconds[rail]:.0f} s)")
+        if "fidelity" in r:
+            f = r["fidelity"]
+            diff = ", ".join(f"{k} {v:+.3g}" for k, v in f["coarse_minus_fine"].items())
+            print(f"  reported by {f['reporting_model']} ({f['step']['reason']}); coarse {f['coarse_model']} "
+                  f"minus fine: {diff} (a difference, not the answer)")
     e = fit.spectral_error_db
     print(f"spectral error: {e['before']:.2f} dB with friction.csv, {e['after']:.2f} dB fitted; "
           f"wrote {args.out / 'friction_fit.json'}")

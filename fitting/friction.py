@@ -30,8 +30,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 from tqdm.auto import tqdm
 
+from jaxchain.convergence import STAT_BANDS
 from jaxchain.effects import EFFECT_SCALE
 from jaxchain.engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
 from jaxchain.errors import DatasetError
@@ -57,7 +59,6 @@ from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals
 PARAMETER_SCALE = {"mu0": 0.02, "G_s_per_m": 0.1, "H_m_per_N": 1e-4} | EFFECT_SCALE
 """Natural scale of every parameter a spectral fit may move (SI)."""
 
-STAT_BANDS = [(0.5, 5.0), (5.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, 100.0)]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,11 +190,12 @@ class RailSimulator:
     (:mod:`jaxchain.engine`).
     """
 
-    def __init__(self, model: ChainModel, data: RailRuns, spec: ModelSpec, theta_range: np.ndarray):
+    def __init__(self, model: ChainModel, data: RailRuns, spec: ModelSpec, theta_range: np.ndarray,
+                 dt_s: float | None = None):
         self.model, self.data, self.spec = model, data, spec
         probe = spec.params(data.runs, jnp.asarray(theta_range, jnp.float32))
         probe = jax.tree_util.tree_map(np.asarray, probe)
-        self.dt_s, steps, _ = choose_time_step(model, probe)
+        self.dt_s, steps, _ = choose_time_step(model, probe, dt_s)  # dt_s: e.g. a converged step
         small = relaxation_is_small(probe, self.dt_s)
         self.cfg = {ax: StepperConfig(self.dt_s, steps, link_axis=ax, small_relaxation=small, effects=spec.effects)
                     for ax in (0, 1)}
@@ -270,6 +272,22 @@ def descend(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior:
         starts: (S, k) starting values of ``sim.spec.names``.
     """
     d, scale = sim.data, sim.spec.scale
+    residuals, jacobian = scaled_residuals(sim, prior, prior_weight)
+    out = lm_host(residuals, jacobian, np.asarray(starts, float) / scale, iterations=iterations, descents=descents,
+                  rule=SPECTRAL, state=state, key=key, progress=progress, label=label or f"fit rail {d.rail}")
+    cov = gauss_newton_covariance(out.jacobian, out.cost, out.jacobian.shape[0])
+    return Descent(out.theta * scale, cov * np.outer(scale, scale), out.cost, out.start_costs)
+
+
+def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight: float = 0.0):
+    """(residuals, Jacobian) of the scaled unknowns z = θ/scale, host functions in float64 NumPy.
+
+    residuals: z (C, k) → weighted dB spectral residuals of every run (C, R) (R = runs × bins, then the
+    prior's k entries if ``prior_weight`` > 0); Jacobian: z (C, k) → (C, R, k) by ``jax.jacfwd``
+    (k tangents ride along the scan), non-finite entries 0.  The residuals of candidate c depend on
+    z_c alone, so k tangents, each moving one unknown of every candidate, give all C Jacobians.
+    """
+    d, scale = sim.data, sim.spec.scale
     k = len(scale)
     prior_z = None if prior is None or prior_weight <= 0 else jnp.asarray(prior / scale)
 
@@ -282,17 +300,13 @@ def descend(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior:
 
     resid_j = jax.jit(resid)
     jac_j = jax.jit(lambda z: jax.jacfwd(lambda dz: resid(z + dz[None, :]))(jnp.zeros(k, z.dtype)))  # (C, R, k)
-    out = lm_host(lambda z: np.asarray(resid_j(jnp.asarray(z, jnp.float32)), float),
-                  lambda z: np.nan_to_num(np.asarray(jac_j(jnp.asarray(z, jnp.float32)), float)),
-                  np.asarray(starts, float) / scale, iterations=iterations, descents=descents, rule=SPECTRAL,
-                  state=state, key=key, progress=progress, label=label or f"fit rail {d.rail}")
-    cov = gauss_newton_covariance(out.jacobian, out.cost, out.jacobian.shape[0])
-    return Descent(out.theta * scale, cov * np.outer(scale, scale), out.cost, out.start_costs)
+    return (lambda z: np.asarray(resid_j(jnp.asarray(z, jnp.float32)), float),
+            lambda z: np.nan_to_num(np.asarray(jac_j(jnp.asarray(z, jnp.float32)), float)))
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
                 progress: bool, label: str | None = None, state: ResumeState | None = None,
-                key: str = "grid") -> tuple[np.ndarray, np.ndarray, float]:
+                key: str = "grid", target: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Derivative-free fit on statistics (band levels in dB) for chaotic (stick–slip) records.
 
     The unknowns with a positive ``span`` (in the friction fit μ0 and G; H is
@@ -300,9 +314,10 @@ def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, poi
     as one vmapped simulation and re-centres a grid of a third the span on the
     best point. Returns (θ, std of θ from the spread of the best 10 % of the
     last grid, cost). Each finished round is kept in ``state[key]`` (a
-    :class:`jaxchain.resume.ResumeState` saves it; a rerun resumes from it).
+    :class:`jaxchain.resume.ResumeState` saves it; a rerun resumes from it).  ``target``: the
+    statistics (B, bands) to match, by default the measured ones.
     """
-    target = sim.statistics_db(sim.data.psd)
+    target = sim.statistics_db(sim.data.psd) if target is None else np.asarray(target)
     saved = None if state is None else state.get(key)
     if saved is None:
         saved = {"round": 0, "centre": list(map(float, theta0)), "half": list(np.asarray(span, float) / 2),
@@ -338,6 +353,8 @@ class FrictionFit:
         spectra: {run_id: (frequency_Hz, measured, before, after PSD)} for the figures.
         seconds: wall time per rail.
         landscape: {rail: (starts (S, 3), loss (S,))} of the gradient-fitted rails (the start grid).
+        fidelity: with a fine model, the measured comparison across models and steps at the fitted
+            parameters (:func:`fitting.fidelity.fidelity_table`, all rails), else None.
     """
 
     rails: dict
@@ -346,6 +363,7 @@ class FrictionFit:
     spectra: dict
     seconds: dict
     landscape: dict = dataclasses.field(default_factory=dict)
+    fidelity: pd.DataFrame | None = None
 
     def to_json(self) -> dict:
         return {"rails": self.rails, "spectral_error_db": self.spectral_error_db, "per_run": self.per_run,
@@ -370,6 +388,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                  starts: int = 5, descents: int = 1, iterations: int = 5, fit_speed_from_m_s: float = 0.15,
                  prior_weight: float = 0.0, grid_points: int = 5, grid_rounds: int = 3,
                  effects: frozenset[str] = frozenset(), effect_params: EffectParams = EffectParams(),
+                 fine_model: ChainModel | None = None, fine_iterations: int = 3, compare: bool = True,
                  state_dir: Path | None = None, restart: bool = False, progress: bool = True) -> FrictionFit:
     """Fit μ0, G, H of every rail (or ``rails``) to the rail's runs.
 
@@ -384,21 +403,36 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
     before and after are reported for every run. ``effects`` with
     ``effect_params``: model extensions held fixed during the fit.
 
+    With ``fine_model`` (the fidelity ladder, :mod:`fitting.fidelity`), ``model`` is the coarse rung:
+    it evaluates the start grid and takes ``iterations`` descents (the grid search on a stick–slip
+    rail); the reported parameters come from the fine model at its converged step
+    (``fine_iterations`` Broyden–Levenberg–Marquardt iterations; on a stick–slip rail a grid corrected
+    to the fine model's statistics), the std includes the misfit, the bins' correlation and the
+    finer-model shift, ``rails[rail]["fidelity"]`` tells the models, steps and the coarse-vs-fine
+    difference, and with ``compare`` :attr:`FrictionFit.fidelity` the comparison across models.
+    "before" errors are then the coarse model's at the friction.csv start, "after" the fine model's.
+    Without it, the fit is the single-model one of earlier versions.
+
     With ``state_dir``, each rail's progress is saved in
     ``state_dir/.friction_<rail>_state.json`` (:class:`jaxchain.resume.ResumeState`,
     fingerprinted by the dataset's files and every setting above) and a rerun
-    resumes from it; a state of other inputs or settings is refused
+    resumes from it, at the stage it stopped in; a state of other inputs or settings is refused
     (:class:`jaxchain.resume.StaleStateError`) unless ``restart``.
     """
+    from .fidelity import fine_gradient_fit, fine_stick_slip_fit
+
     spec = ModelSpec(material, drive, effects=frozenset(effects), effect_params=effect_params)
     rails = rails or sorted({r.rail for r in dataset.runs})
-    out_rails, per_run, spectra, seconds, landscape = {}, {}, {}, {}, {}
+    out_rails, per_run, spectra, seconds, landscape, tables = {}, {}, {}, {}, {}, []
     before_all, after_all = [], []
     settings = {"material": field_floats(material), "drive": field_floats(drive), "effects": sorted(effects),
                 "effect_params": field_floats(effect_params), "segments": model.segments, "run_in_s": run_in_s,
                 "band": list(band), "starts": starts, "descents": descents, "iterations": iterations,
                 "fit_speed_from_m_s": fit_speed_from_m_s, "prior_weight": prior_weight, "grid_points": grid_points,
                 "grid_rounds": grid_rounds}
+    if fine_model is not None:
+        settings |= {"fine_segments": fine_model.segments, "fine_iterations": fine_iterations, "compare": compare}
+    coarse = "" if fine_model is None else f" · coarse K={model.segment_links}"
     for rail in rails:
         t0 = time.perf_counter()
         state = ResumeState(None if state_dir is None else Path(state_dir) / f".friction_{rail}_state.json",
@@ -408,24 +442,42 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
         data = prepare_rail(dataset, rail, run_in_s, band)
         cand = start_grid(start, starts)
         theta_range = np.concatenate([cand * 1.6, cand * 0.5])
+        fine = None
         if start[1] < 0:
             fit_data = data
             sim = RailSimulator(model, data, spec, theta_range)
-            theta, std, _ = grid_search(sim, start, span=np.array([0.3 * start[0], 2.0 * abs(start[1]), 0.0]),
-                                        points=grid_points, rounds=grid_rounds, progress=progress, state=state)
+            span = np.array([0.3 * start[0], 2.0 * abs(start[1]), 0.0])
+            theta, std, _ = grid_search(sim, start, span=span, points=grid_points, rounds=grid_rounds,
+                                        progress=progress, state=state, label=f"grid fit rail {rail}{coarse}")
             method = "grid search on band statistics (stick–slip)"
+            if fine_model is not None:
+                fine = fine_stick_slip_fit(sim, fine_model, data, theta, std, theta_range, span=span / 9,
+                                           points=grid_points, rounds=2, compare=compare, state=state,
+                                           progress=progress)
+                method += f", coarse grid corrected to the fine model {fine.info['reporting_model']}"
         else:
             fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in data.runs])
             fit_data = data.subset(fast) if fast.sum() >= 2 else data
             sim = RailSimulator(model, fit_data, spec, theta_range)
             descent = descend(sim, cand, descents=descents, prior=start, prior_weight=prior_weight,
-                              iterations=iterations, state=state, progress=progress)
+                              iterations=iterations, state=state, progress=progress, label=f"fit rail {rail}{coarse}")
             theta, std = descent.theta, np.sqrt(np.clip(np.diag(descent.cov), 0, None))
             landscape[rail] = (cand, descent.start_costs)
             method = "Levenberg–Marquardt, forward-mode Jacobian"
+            if fine_model is not None:
+                fine = fine_gradient_fit(sim, fine_model, data, fit_data, theta, theta_range, prior=start,
+                                         prior_weight=prior_weight, iterations=fine_iterations, compare=compare,
+                                         state=state, progress=progress)
+                method += f", then Broyden updates on the fine model {fine.info['reporting_model']}"
         if fit_data is not data:
             sim = RailSimulator(model, data, spec, theta_range)
-        psd = np.asarray(sim.psd(jnp.asarray(np.stack([start, theta]), jnp.float32)))
+        if fine is None:
+            psd = np.asarray(sim.psd(jnp.asarray(np.stack([start, theta]), jnp.float32)))
+        else:
+            theta, std = fine.theta, fine.std
+            psd = np.stack([np.asarray(sim.psd(jnp.asarray(start[None], jnp.float32)))[0], fine.psd])
+            if fine.table is not None:
+                tables.append(fine.table)
         e_before, e_after = sim.errors_db(psd[0]), sim.errors_db(psd[1])
         for r, b, a, pb, pa, pm in zip(data.runs, e_before, e_after, psd[0], psd[1], data.psd):
             per_run[r.run_id] = {"before_db": float(b), "after_db": float(a)}
@@ -436,10 +488,12 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
         out_rails[rail] = {k: float(v) for k, v in zip(keys, theta)} | {
             "std": {k: float(v) for k, v in zip(keys, std)}, "method": method,
             "start": {k: float(v) for k, v in zip(keys, start)}, "fitted_runs": [r.run_id for r in fit_data.runs]}
+        if fine is not None:
+            out_rails[rail]["fidelity"] = fine.info
         seconds[rail] = time.perf_counter() - t0
     rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
     return FrictionFit(out_rails, {"before": rms(before_all), "after": rms(after_all)}, per_run, spectra, seconds,
-                       landscape)
+                       landscape, pd.concat(tables, ignore_index=True) if tables else None)
 
 
 def friction_figures(fit: FrictionFit, dataset: Dataset):

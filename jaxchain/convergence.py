@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
 from .model import ChainModel
 from .params import ModelParams
 from .simulate import choose_time_step, run_model

@@ -1,0 +1,332 @@
+"""The fidelity ladder of the friction fit: a coarse model finds the basin, the faithful one answers.
+
+At 0.30 m/s on rig-baseline the 4-link-segment model's spectrum at the true parameters is 7–12 dB off
+the record, the full chain's 1.1–1.4 dB (issue 13); a fit on the coarse model moves μ0 and G to make
+up for the reduction.  So :func:`fitting.friction.fit_friction` with a fine model
+
+1. evaluates the start grid and takes the first Levenberg–Marquardt iterations on the coarse model;
+2. chooses the fine model's step by convergence (:mod:`jaxchain.convergence`);
+3. descends on the fine model (:func:`broyden_descent`: one fine Jacobian by forward mode, then
+   Broyden's secant updates, so each further iteration costs one fine simulation);
+4. measures how far the reporting model is from a finer one (:func:`fidelity_table`) and widens the
+   standard deviation by the parameter shift that difference would cause (:func:`fit_std`).
+
+On a stick–slip rail (a chaotic record, no gradient) the fine stage corrects the coarse grid's
+statistics by the fine model's offset at the coarse optimum and searches again
+(:func:`refine_stick_slip`): two fine simulations of the rail instead of a fine grid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from jaxchain.resume import ResumeState
+from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
+
+from ._lm import SPECTRAL, damped_step, gauss_newton_covariance
+from .spectra import level_db
+
+FIDELITY_BANDS = ((0.5, 20.0), (20.0, 50.0), (50.0, 100.0))
+"""Bands (Hz) of the fidelity comparison, as in issue 13's table."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FineDescent:
+    """Result of :func:`broyden_descent`.
+
+    Attributes:
+        z: the end point in scaled unknowns (k,); cost: its sum of squares;
+        residuals: (R,) and jacobian: (R, k) there (the Broyden-updated one); iterations: done.
+    """
+
+    z: np.ndarray
+    cost: float
+    residuals: np.ndarray
+    jacobian: np.ndarray
+    iterations: int
+
+
+def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, state: ResumeState | None = None,
+                    key: str = "fine", progress: bool = False, label: str = "fine descent") -> FineDescent:
+    """Levenberg–Marquardt from ``z0`` with one true Jacobian and Broyden's rank-one updates after it.
+
+    The fine model costs 14× the coarse one per simulation and its forward-mode Jacobian about four
+    simulations more; Broyden's update J ← J + (Δr − J·s) sᵀ / (sᵀ s) after every trial step s makes
+    J exact along the directions tried, so each iteration costs one simulation.  λ follows
+    :data:`fitting._lm.SPECTRAL`.  The state (z, λ, cost, r, J) is kept in ``state[key]`` after every
+    iteration, so a rerun resumes where it stopped.
+
+    Args:
+        residuals: z (1, k) → r (1, R); jacobian: z (1, k) → (1, R, k).
+        z0: start, (k,).
+    """
+    rule = SPECTRAL
+    saved = None if state is None else state.get(key)
+    if saved is None:
+        z = np.asarray(z0, float)[None]
+        r = residuals(z)
+        saved = {"z": z[0].tolist(), "lam": rule.initial, "cost": float(np.sum(r**2)), "r": r[0].tolist(),
+                 "J": jacobian(z)[0].tolist(), "iteration": 0, "stopped": False}
+        if state is not None:
+            state[key] = saved
+    z, r, J = (np.asarray(saved[k], float) for k in ("z", "r", "J"))
+    lam, cost, it, stopped = float(saved["lam"]), float(saved["cost"]), int(saved["iteration"]), saved["stopped"]
+    bar = tqdm(total=iterations, initial=it, desc=label, disable=not progress, leave=False)
+    while it < iterations and not stopped:
+        with jax.enable_x64(True):
+            step = np.asarray(damped_step(jnp.asarray(J[None]), jnp.asarray(r[None]), jnp.asarray([lam]),
+                                          jnp.ones(len(z)), rule))[0]
+        r_t = residuals((z + step)[None])[0]
+        cost_t = float(np.sum(r_t**2)) if np.all(np.isfinite(r_t)) else np.inf
+        if np.isfinite(cost_t) and step @ step > 0:
+            J = J + np.outer(r_t - r - J @ step, step) / (step @ step)
+        if cost_t < cost:
+            z, r, cost, lam = z + step, r_t, cost_t, lam * rule.accept
+        else:
+            lam *= rule.reject
+        it += 1
+        stopped = bool(np.linalg.norm(step) < rule.step_tol)
+        if state is not None:
+            state[key] = {"z": z.tolist(), "lam": lam, "cost": cost, "r": r.tolist(), "J": J.tolist(),
+                          "iteration": it, "stopped": stopped}
+        bar.update(1)
+    bar.close()
+    return FineDescent(z, cost, r, J, it)
+
+
+def welch_noise(samples: int, segment: int) -> tuple[float, float]:
+    """(effective segments, bin correlation factor) of the Welch estimate of ``samples`` (Hann, 50 % overlap)."""
+    window = hann(segment)
+    segments = (samples - segment) // (segment // 2) + 1
+    return welch_effective_segments(segments, window, segment // 2), bin_correlation_factor(window)
+
+
+def fit_std(jacobian: np.ndarray, residuals: np.ndarray, bins: int, correlation: float,
+            shift: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Standard deviation of θ (scaled unknowns) from the misfit, the bins' correlation and the model reduction.
+
+    * The Gauss–Newton covariance s²(JᵀJ)⁻¹ with s² = RSS / (n_eff − k) over the n_eff = bins /
+      ``correlation`` independent residuals (:func:`jaxchain.spectra.bin_correlation_factor`): the
+      misfit left at the optimum, model error included, sets the scale, and correlated bins count once.
+    * ``shift``: the first-order parameter shift −(JᵀJ)⁻¹Jᵀ(r_finer − r) a finer model's residuals
+      would cause, added in quadrature (the discrepancy left in the reporting model).
+
+    Args:
+        jacobian: (R, k); residuals: (R,); bins: the residuals that carry weight (in band).
+
+    Returns:
+        (std (k,), covariance (k, k), {"s2", "n_eff", "gauss_newton_std", "reduction_shift"}).
+    """
+    k = jacobian.shape[1]
+    n_eff = bins / correlation
+    cov = gauss_newton_covariance(jacobian, float(residuals @ residuals), int(round(n_eff)))
+    gn = np.sqrt(np.clip(np.diag(cov), 0, None))
+    total = cov if shift is None else cov + np.outer(shift, shift)
+    std = np.sqrt(np.clip(np.diag(total), 0, None))
+    return std, total, {"s2": float(residuals @ residuals) / max(n_eff - k, 1), "n_eff": n_eff,
+                        "gauss_newton_std": gn, "reduction_shift": None if shift is None else np.asarray(shift)}
+
+
+def parameter_shift(jacobian: np.ndarray, residuals: np.ndarray, residuals_finer: np.ndarray) -> np.ndarray:
+    """−(JᵀJ)⁺Jᵀ(r_finer − r): where a fit on the finer model would move θ, to first order, (k,)."""
+    return -np.linalg.pinv(jacobian) @ (residuals_finer - residuals)
+
+
+def log_spectral_distance(psd_a, psd_b, noise, frequency_Hz, bands=FIDELITY_BANDS) -> np.ndarray:
+    """RMS dB difference of two PSDs (B, F), each with the floor ``noise`` (B,) added, per band: (B, bands)."""
+    da, db = (np.asarray(level_db(np.asarray(p), np.asarray(noise)[:, None])) for p in (psd_a, psd_b))
+    return np.stack([np.sqrt(np.mean((da - db)[:, (frequency_Hz >= lo) & (frequency_Hz < hi)] ** 2, axis=1))
+                     for lo, hi in bands], axis=1)
+
+
+def fidelity_table(rail: str, run_ids, frequency_Hz, noise, measured_psd, reporting: str, rows: dict,
+                   noise_db: float, bands=FIDELITY_BANDS) -> pd.DataFrame:
+    """The measured comparison across fidelities, one row per (run, model, band).
+
+    Args:
+        rows: {model label: PSD (B, F) at the fitted parameters}, ``reporting`` one of them.
+        noise_db: the record's own dB scatter per bin, 10/ln 10 / sqrt(effective segments).
+
+    Columns: rail, run_id, model, band_Hz, to_record_dB (log-spectral distance to the measured
+    record), to_reporting_dB (to the reporting model), record_noise_dB.
+    """
+    out = []
+    ref = rows[reporting]
+    for label, psd in rows.items():
+        rec = log_spectral_distance(psd, measured_psd, noise, frequency_Hz, bands)
+        rep = log_spectral_distance(psd, ref, noise, frequency_Hz, bands)
+        for i, rid in enumerate(run_ids):
+            for j, (lo, hi) in enumerate(bands):
+                out.append({"rail": rail, "run_id": rid, "model": label, "band_Hz": f"{lo:g}–{hi:g}",
+                            "to_record_dB": float(rec[i, j]), "to_reporting_dB": float(rep[i, j]),
+                            "record_noise_dB": noise_db})
+    return pd.DataFrame(out)
+
+
+CONVERGENCE_RUN_S = 10.0
+"""Length of the short runs of the step-convergence check, s (statistics after :data:`CONVERGENCE_RUN_IN_S`)."""
+
+CONVERGENCE_RUN_IN_S = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class FineResult:
+    """The fine stage of one rail.
+
+    Attributes:
+        theta: the reported (μ0, G, H), (3,); std: their standard deviations, (3,).
+        psd: the reporting model's PSD of every run of the rail at theta, (B, F).
+        info: JSON-able: models, steps and why, the coarse-vs-fine difference, the std's parts.
+        table: the fidelity comparison (:func:`fidelity_table`), or None.
+    """
+
+    theta: np.ndarray
+    std: np.ndarray
+    psd: np.ndarray
+    info: dict
+    table: pd.DataFrame | None
+
+
+def converged_step(fine_model, data, spec, theta, state: ResumeState | None, key: str, max_halvings: int) -> dict:
+    """The fine model's step for the rail's runs at theta (:func:`jaxchain.convergence.converged_time_step`), kept."""
+    from jaxchain.convergence import converged_time_step
+
+    saved = None if state is None else state.get(key)
+    if saved is None:
+        p = jax.tree_util.tree_map(np.asarray, spec.params(data.runs, jnp.asarray(np.atleast_2d(theta), jnp.float32)))
+        saved = converged_time_step(fine_model, p, duration_s=CONVERGENCE_RUN_S, run_in_s=CONVERGENCE_RUN_IN_S,
+                                    max_halvings=max_halvings, effects=spec.effects).to_json()
+        if state is not None:
+            state[key] = saved
+    return saved
+
+
+def _label(model, dt_s: float) -> str:
+    return f"K={model.segment_links} dt={dt_s:.3g}s"
+
+
+def comparison_models(coarse, fine) -> list:
+    """The models of the comparison: the coarse and fine ones, and K = 2 and K = 1 where the rig allows."""
+    from jaxchain.errors import InputError
+    from jaxchain.simulate import cached_model
+
+    out = {coarse.segment_links: coarse, fine.segment_links: fine}
+    for k in (2, 1):
+        if k not in out:
+            try:
+                out[k] = cached_model(fine.rig, k)
+            except InputError:  # K does not divide this rig's links
+                continue
+    return [out[k] for k in sorted(out, reverse=True)]
+
+
+def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarray, theta_range: np.ndarray, *,
+                      prior, prior_weight: float, iterations: int, compare: bool, state: ResumeState | None,
+                      progress: bool) -> FineResult:
+    """Steady-sliding rail: descend on the fine model at its converged step from the coarse optimum ``theta_c``."""
+    from .friction import RailSimulator, scaled_residuals
+    from .spectra import SEGMENT_S, spectral_residuals
+
+    spec = coarse_sim.spec
+    scale = spec.scale
+    conv = converged_step(fine_model, fit_data, spec, theta_c, state, "fine_step", max_halvings=2)
+    fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"])
+    label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)}"
+    res, jac = scaled_residuals(fine, prior, prior_weight)
+    fd = broyden_descent(res, jac, theta_c / scale, iterations=iterations, state=state, key="fine",
+                         progress=progress, label=label)
+    theta = fd.z * scale
+    finer = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=fine.dt_s / 2)
+    psd_finer = np.asarray(finer.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+    d = fit_data
+    r_finer = np.asarray(spectral_residuals(psd_finer, d.db, d.noise, d.weights), float).reshape(-1)
+    r_finer = np.concatenate([r_finer, fd.residuals[r_finer.size:]])  # the prior's entries do not change
+    shift = parameter_shift(fd.jacobian, fd.residuals, r_finer)
+    s_eff, corr = welch_noise(fine.samples - fine.start, int(round(SEGMENT_S * fine_model.rig.sample_rate_hz)))
+    std_z, _, parts = fit_std(fd.jacobian, fd.residuals, int(np.count_nonzero(d.weights)), corr, shift)
+    all_fine = fine if len(data.runs) == len(fit_data.runs) else RailSimulator(fine_model, data, spec, theta_range,
+                                                                               dt_s=fine.dt_s)
+    psd = np.asarray(all_fine.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+    table = None
+    noise_db = 10 / np.log(10) / np.sqrt(s_eff)
+    if compare:
+        reporting = _label(fine_model, fine.dt_s)
+        rows = {}
+        for m in comparison_models(coarse_sim.model, fine_model):
+            if m is fine_model:
+                rows[reporting] = psd
+            else:
+                sim = RailSimulator(m, data, spec, theta_range)
+                rows[_label(m, sim.dt_s)] = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+        keep = np.array([r in fit_data.runs for r in data.runs])
+        halved = fidelity_table(data.rail, [r.run_id for r in fit_data.runs], d.frequency_Hz, d.noise, d.psd,
+                                reporting, {reporting: psd[keep], _label(fine_model, finer.dt_s): psd_finer},
+                                noise_db)
+        table = pd.concat([fidelity_table(data.rail, [r.run_id for r in data.runs], data.frequency_Hz, data.noise,
+                                          data.psd, reporting, rows, noise_db),
+                           halved[halved.model != reporting]], ignore_index=True)
+    info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
+            "step": conv, "fine_iterations": fd.iterations, "fine_cost": fd.cost,
+            "coarse": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c))),
+            "coarse_minus_fine": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c - theta))),
+            "std_parts": {"residual_variance_per_dof": parts["s2"], "effective_bins": parts["n_eff"],
+                          "bin_correlation_factor": corr, "effective_segments": s_eff,
+                          "gauss_newton": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"),
+                                                   map(float, parts["gauss_newton_std"] * scale))),
+                          "finer_step_shift": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, shift * scale)))},
+            "record_noise_dB": float(noise_db)}
+    return FineResult(theta, std_z * scale, psd, info, table)
+
+
+def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coarse_std: np.ndarray,
+                        theta_range: np.ndarray, *, span: np.ndarray, points: int, rounds: int, compare: bool,
+                        state: ResumeState | None, progress: bool) -> FineResult:
+    """Stick–slip rail: a grid on the coarse model corrected by the fine model's offset at ``theta_c``.
+
+    The fine model runs at the converged step; its band statistics at the coarse optimum give the
+    offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model matches the
+    measured statistics minus o (an additive, zeroth-order correction of the coarse model).  The
+    std is the last grid's spread with the coarse-vs-fine difference in quadrature.
+    """
+    from .friction import RailSimulator, grid_search
+
+    spec = coarse_sim.spec
+    conv = converged_step(fine_model, data, spec, theta_c, state, "fine_step", max_halvings=2)
+    fine = RailSimulator(fine_model, data, spec, theta_range, dt_s=conv["dt_s"])
+    saved = None if state is None else state.get("fine_offset")
+    if saved is None:
+        both = [np.asarray(s.psd(jnp.asarray(theta_c[None], jnp.float32)))[0] for s in (fine, coarse_sim)]
+        saved = (fine.statistics_db(both[0]) - coarse_sim.statistics_db(both[1])).tolist()
+        if state is not None:
+            state["fine_offset"] = saved
+    offset = np.asarray(saved)
+    target = coarse_sim.statistics_db(data.psd) - offset
+    label = f"grid rail {data.rail} · coarse corrected to fine {_label(fine_model, fine.dt_s)}"
+    theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds, progress=progress,
+                                     state=state, key="fine_grid", target=target, label=label)
+    psd = np.asarray(fine.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+    std = np.sqrt(grid_std**2 + (theta - theta_c) ** 2)
+    table = None
+    if compare:
+        reporting = _label(fine_model, fine.dt_s)
+        rows = {reporting: psd}
+        for m in comparison_models(coarse_sim.model, fine_model):
+            if m is not fine_model:
+                sim = coarse_sim if m is coarse_sim.model else RailSimulator(m, data, spec, theta_range)
+                rows[_label(m, sim.dt_s)] = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+        table = fidelity_table(data.rail, [r.run_id for r in data.runs], data.frequency_Hz, data.noise, data.psd,
+                               reporting, rows, float("nan"))
+    names = ("mu0", "G_s_per_m", "H_m_per_N")
+    info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
+            "step": conv, "coarse": dict(zip(names, map(float, theta_c))),
+            "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
+            "std_parts": {"grid_spread": dict(zip(names, map(float, grid_std))),
+                          "coarse_vs_fine": dict(zip(names, map(float, np.abs(theta - theta_c))))},
+            "statistics_offset_dB": offset.tolist(), "coarse_std": dict(zip(names, map(float, coarse_std)))}
+    return FineResult(theta, std, psd, info, table)

@@ -1,0 +1,52 @@
+"""The fidelity ladder on data no rung of it made: a virtual rig simulated with a finer model than the fit's.
+
+The records come from the 2-link-segment model (K = 2); the fit's coarse rung is K = 10 and its
+fine, reporting rung K = 5, so neither the coarse nor the fine model is the one that made the data
+(no inverse crime).  The truth is drawn with a seeded RNG, away from the start grid's points.
+"""
+
+import numpy as np
+import pytest
+
+from fitting.friction import fit_friction, start_grid
+from fitting.virtual_rig import run_id, write_virtual_dataset
+from jaxchain import FrictionParams, build_model, load_dataset, load_params
+from jaxchain.params import ParameterSet
+from jaxchain.rig import Run
+
+DATA_K, COARSE_K, FINE_K = 2, 10, 5
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    rng = np.random.default_rng(2026)
+    truth = FrictionParams(float(rng.uniform(0.16, 0.20)), float(rng.uniform(0.18, 0.30)), 2e-4)
+    drift = FrictionParams(truth.mu0 * 1.08, truth.G_s_per_m * 0.7, 2e-4)  # friction.csv measured before the runs
+    base = load_params()
+    pset = ParameterSet(base.material, {"A": truth}, base.drive)
+    runs = [Run(run_id(v, m, "A", 12), v, m, "A", 12) for v, m in ((0.15, 50.0), (0.22, 10.0), (0.30, 50.0))]
+    path = write_virtual_dataset(tmp_path_factory.mktemp("fine") / "ds", pset, runs, duration_s=10.0,
+                                 segment_links=DATA_K, friction_drift={"A": drift}, seed=5)
+    return load_dataset(path), pset, truth
+
+
+@pytest.mark.slow
+def test_ladder_recovers_friction_of_a_finer_model_and_its_2_sigma_covers_it(case, tmp_path):
+    ds, pset, truth = case
+    grid = start_grid(np.array([truth.mu0 * 1.08, truth.G_s_per_m * 0.7, 2e-4]), 3)
+    assert np.min(np.abs(grid[:, 0] - truth.mu0)) > 0.002  # the truth is no point of the start grid
+    fit = fit_friction(ds, pset.material, pset.drive, build_model(ds.rig, COARSE_K), rails=["A"], run_in_s=4.0,
+                       starts=3, iterations=3, fine_model=build_model(ds.rig, FINE_K), fine_iterations=3,
+                       state_dir=tmp_path, progress=False)
+    r = fit.rails["A"]
+    for name, tol in (("mu0", 0.03), ("G_s_per_m", 0.10)):
+        value, std, true = r[name], r["std"][name], getattr(truth, name)
+        assert value == pytest.approx(true, rel=tol), name
+        assert abs(value - true) <= 2 * std, (name, value, std)
+    info = r["fidelity"]
+    assert info["reporting_model"].startswith(f"K={FINE_K} ")
+    table = fit.fidelity
+    rep = table[table.model == info["reporting_model"]]
+    assert (rep.to_reporting_dB == 0).all()
+    finer = table[(table.model != info["reporting_model"]) & table.model.str.startswith(f"K={FINE_K} ")]
+    assert len(finer) and (finer.to_reporting_dB < finer.record_noise_dB).all()  # agrees with the finer step
