@@ -10,7 +10,9 @@ no model declares in ``hidden.toml``).  For each dataset this script runs, as a 
 
 (each skipped when its result is already in OUT, so an interrupted validation resumes; ``--only`` picks
 commands) and writes ``OUT/validation.md`` and ``OUT/validation.csv``: parameter, truth, fit, ±2σ,
-error, whether the ±2σ interval holds the truth, and the command's wall time.  For the close loop it
+error, whether the ±2σ interval holds the truth, and the command's wall time.  For fit-friction it
+adds, per run of a positive-gradient rail, the spectral error after the fit against the truth's own
+(the reporting model at truth.toml; "truth_in_2sigma" there: after ≤ 1.1 × truth).  For the close loop it
 also lists the effects added against the hidden ones and the unexplained lines.
 
 It takes hours on a 2-core CPU (fit-friction ≈ 11 min and close-loop ≈ 20–30 min per dataset idle);
@@ -93,10 +95,12 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                                      times.get(f"{ds}/fit-hysteresis")))
             fric = o / "friction" / "friction_fit.json"
             if fric.exists():
-                for rail, r in json.loads(fric.read_text())["rails"].items():
+                doc = json.loads(fric.read_text())
+                for rail, r in doc["rails"].items():
                     for k in ("mu0", "G_s_per_m", "H_m_per_N"):
                         rows.append(_row(ds, "fit-friction", f"{rail}.{k}", truth["friction"][rail][k], r[k],
                                          r.get("std", {}).get(k), times.get(f"{ds}/fit-friction")))
+                rows += truth_error_rows(ds_dir, doc, o / "friction" / "truth_errors.json")
             report = o / "close_loop" / "report.json"
             if report.exists():
                 rep = json.loads(report.read_text())
@@ -128,6 +132,50 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
     (out / "validation.md").write_text("# Truth against fit on the shared independent datasets\n\n"
                                        + markdown_table(table) + "\n")
     return table
+
+
+def truth_error_rows(ds_dir: Path, fit: dict, cache: Path) -> list[dict]:
+    """Per run of a positive-gradient rail: the spectral error after the fit against the truth's own.
+
+    The truth's error is the reporting model's (segment links and step from ``friction_fit.json``)
+    at truth.toml against the noisy record, with the fit's run-in (20 s) and band — the error no
+    parameter values of that model can beat on average; the target is after ≤ 1.1 × truth.  Kept in
+    ``cache`` (it costs a full-chain simulation of the rail's runs).
+    """
+    import jax.numpy as jnp
+    import numpy as np
+
+    from fitting.friction import ModelSpec, RailSimulator, prepare_rail
+    from jaxchain.params import load_params
+    from jaxchain.rig import load_dataset
+    from jaxchain.simulate import cached_model
+
+    errors = json.loads(cache.read_text()) if cache.exists() else {}
+    rows = []
+    ds = load_dataset(ds_dir)
+    truth = load_params(ds_dir / "truth.toml")
+    for rail, r in fit["rails"].items():
+        fr = truth.friction[rail]
+        if float(fr.G_s_per_m) < 0:
+            continue
+        fid = r.get("fidelity", {})
+        # results written before the ladder stored these keys name the model "K=<k> dt=<dt>s" only
+        k = fid.get("reporting_segment_links") or (int(fid["reporting_model"].split()[0][2:]) if fid else 4)
+        dt = fid["step"]["dt_s"] if fid else None
+        if rail not in errors:
+            data = prepare_rail(ds, rail, 20.0, (0.5, 100.0))
+            spec = ModelSpec(truth.material, truth.drive, (float(fr.mu0), float(fr.G_s_per_m), float(fr.H_m_per_N)),
+                             names=())
+            sim = RailSimulator(cached_model(ds.rig, k), data, spec, np.zeros((1, 0)), dt_s=dt)
+            e = sim.errors_db(np.asarray(sim.psd(jnp.zeros((1, 0), jnp.float32)))[0])
+            errors[rail] = {run.run_id: float(v) for run, v in zip(data.runs, e)}
+            cache.write_text(json.dumps(errors, indent=2))
+        for run_id, e_truth in errors[rail].items():
+            after = fit["per_run"][run_id]["after_db"]
+            rows.append({"dataset": ds_dir.name, "command": "fit-friction", "parameter": f"{run_id} spectral error dB",
+                         "truth": e_truth, "fit": after, "error_pct": 100 * (after / e_truth - 1),
+                         "truth_in_2sigma": after <= 1.1 * e_truth})
+    return rows
 
 
 def markdown_table(table: pd.DataFrame) -> str:

@@ -272,7 +272,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarra
                                           data.psd, reporting, rows, noise_db),
                            halved[halved.model != reporting]], ignore_index=True)
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
-            "step": conv, "fine_iterations": fd.iterations, "fine_cost": fd.cost,
+            "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
+            "fine_iterations": fd.iterations, "fine_cost": fd.cost,
             "coarse": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c))),
             "coarse_minus_fine": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c - theta))),
             "std_parts": {"residual_variance_per_dof": parts["s2"], "effective_bins": parts["n_eff"],
@@ -324,7 +325,8 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
                                reporting, rows, float("nan"))
     names = ("mu0", "G_s_per_m", "H_m_per_N")
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
-            "step": conv, "coarse": dict(zip(names, map(float, theta_c))),
+            "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
+            "coarse": dict(zip(names, map(float, theta_c))),
             "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
             "std_parts": {"grid_spread": dict(zip(names, map(float, grid_std))),
                           "coarse_vs_fine": dict(zip(names, map(float, np.abs(theta - theta_c))))},

@@ -34,7 +34,7 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
                           noise_m_s2: float = 0.02, segment_links: int = 4, seed: int = 0,
                           rig_toml: Path = DEFAULT_RIG_PATH, friction_drift: dict[str, FrictionParams] | None = None,
                           friction_noise: float = 0.004, effects: frozenset[str] = frozenset(),
-                          effect_params: EffectParams = EffectParams()) -> Path:
+                          effect_params: EffectParams = EffectParams(), dt_s: float | None = None) -> Path:
     """Simulate ``runs`` and write them as a dataset folder; returns its path.
 
     Args:
@@ -44,6 +44,7 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
             50 kg and 0.05–0.30 m/s with ``friction_noise`` scatter.
         effects, effect_params: model extensions in force during the runs
             (:mod:`jaxchain.effects`); nothing in the files declares them.
+        dt_s: the simulations' time step (default: the stability rule's), e.g. a finer one than a fit's.
     """
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -53,7 +54,7 @@ def write_virtual_dataset(out: str | Path, pset: ParameterSet, runs: list[Run], 
     model = build_model(rig, segment_links)
     for r in runs:
         p = dataclasses.replace(pset.for_run(r.speed_m_s, r.load_kg, r.rail, r.teeth), effects=effect_params)
-        rec = run_model(model, p, duration_s, progress=False, effects=effects).record
+        rec = run_model(model, p, duration_s, dt_s=dt_s, progress=False, effects=effects).record
         accel = rec.accel_m_s2.to_numpy() + rng.normal(scale=noise_m_s2, size=len(rec))
         write_csv_atomic(pd.DataFrame({"time_s": rec.time_s, "accel_m_s2": accel}), out / "runs" / f"{r.run_id}.csv")
     write_csv_atomic(pd.DataFrame([{"run_id": r.run_id, "speed_m_s": r.speed_m_s, "load_kg": r.load_kg,

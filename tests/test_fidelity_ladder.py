@@ -1,8 +1,9 @@
 """The fidelity ladder on data no rung of it made: a virtual rig simulated with a finer model than the fit's.
 
-The records come from the 2-link-segment model (K = 2); the fit's coarse rung is K = 10 and its
-fine, reporting rung K = 5, so neither the coarse nor the fine model is the one that made the data
-(no inverse crime).  The truth is drawn with a seeded RNG, away from the start grid's points.
+The records come from the 5-link-segment model at half its stability step; the fit's coarse rung is
+K = 10 and its fine, reporting rung K = 5 at the step the convergence check picks, so no rung is the
+model that made the data (no inverse crime: the fine rung differs from it by the step, the coarse one
+by K and the step).  The truth is drawn with a seeded RNG, away from the start grid's points.
 """
 
 import numpy as np
@@ -10,11 +11,12 @@ import pytest
 
 from fitting.friction import fit_friction, start_grid
 from fitting.virtual_rig import run_id, write_virtual_dataset
-from jaxchain import FrictionParams, build_model, load_dataset, load_params
+from jaxchain import FrictionParams, build_model, load_dataset, load_params, load_rig
 from jaxchain.params import ParameterSet
 from jaxchain.rig import Run
+from jaxchain.simulate import choose_time_step
 
-DATA_K, COARSE_K, FINE_K = 2, 10, 5
+DATA_K, COARSE_K, FINE_K = 5, 10, 5
 
 
 @pytest.fixture(scope="module")
@@ -25,8 +27,11 @@ def case(tmp_path_factory):
     base = load_params()
     pset = ParameterSet(base.material, {"A": truth}, base.drive)
     runs = [Run(run_id(v, m, "A", 12), v, m, "A", 12) for v, m in ((0.15, 50.0), (0.22, 10.0), (0.30, 50.0))]
-    path = write_virtual_dataset(tmp_path_factory.mktemp("fine") / "ds", pset, runs, duration_s=10.0,
-                                 segment_links=DATA_K, friction_drift={"A": drift}, seed=5)
+    folder = tmp_path_factory.mktemp("fine") / "ds"
+    p = pset.for_run(0.30, 50.0, "A", 12)
+    dt = choose_time_step(build_model(load_rig(), DATA_K), p)[0] / 2
+    path = write_virtual_dataset(folder, pset, runs, duration_s=16.0, segment_links=DATA_K,
+                                 friction_drift={"A": drift}, seed=5, dt_s=dt)
     return load_dataset(path), pset, truth
 
 
