@@ -133,6 +133,31 @@ def fit_std(jacobian: np.ndarray, residuals: np.ndarray, bins: int, correlation:
                         "gauss_newton_std": gn, "reduction_shift": None if shift is None else np.asarray(shift)}
 
 
+def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """Std of the searched unknowns (``step`` > 0) of a fit on band statistics, from their misfit.
+
+    The sensitivities S of the statistics (B·bands) to the unknowns by central differences of
+    ``step`` (one coarse simulation of 2k + 1 candidates), the misfit s² = Σ(stats − target)² /
+    (n − k) at θ — a chaotic record's realisation noise and what the model misses, both — and
+    s²(SᵀS)⁻¹, as for the gradient rails; 0 for the held unknowns, (k,).
+    """
+    on = np.flatnonzero(np.asarray(step) > 0)
+    cand = [theta] + [theta + sign * step[i] * np.eye(len(theta))[i] for i in on for sign in (1, -1)]
+    stats = sim.statistics_db(np.asarray(sim.psd(jnp.asarray(np.stack(cand), jnp.float32))))
+    flat = stats.reshape(len(cand), -1)
+    S = np.stack([(flat[1 + 2 * j] - flat[2 + 2 * j]) / (2 * step[i]) for j, i in enumerate(on)], axis=1)
+    r = flat[0] - np.asarray(target).reshape(-1)
+    cov = gauss_newton_covariance(S, float(r @ r), r.size)
+    out = np.zeros(len(theta))
+    out[on] = np.sqrt(np.clip(np.diag(cov), 0, None))
+    return out
+
+
+def remaining_step(jacobian: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """The Gauss–Newton step −(JᵀJ)⁺Jᵀr still to go from the descent's end point: how far it stopped short, (k,)."""
+    return -np.linalg.pinv(jacobian) @ residuals
+
+
 def parameter_shift(jacobian: np.ndarray, residuals: np.ndarray, residuals_finer: np.ndarray) -> np.ndarray:
     """−(JᵀJ)⁺Jᵀ(r_finer − r): where a fit on the finer model would move θ, to first order, (k,)."""
     return -np.linalg.pinv(jacobian) @ (residuals_finer - residuals)
@@ -249,7 +274,9 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarra
     r_finer = np.concatenate([r_finer, fd.residuals[r_finer.size:]])  # the prior's entries do not change
     shift = parameter_shift(fd.jacobian, fd.residuals, r_finer)
     s_eff, corr = welch_noise(fine.samples - fine.start, int(round(SEGMENT_S * fine_model.rig.sample_rate_hz)))
+    short = remaining_step(fd.jacobian, fd.residuals)
     std_z, _, parts = fit_std(fd.jacobian, fd.residuals, int(np.count_nonzero(d.weights)), corr, shift)
+    std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
     all_fine = fine if len(data.runs) == len(fit_data.runs) else RailSimulator(fine_model, data, spec, theta_range,
                                                                                dt_s=fine.dt_s)
     psd = np.asarray(all_fine.psd(jnp.asarray(theta[None], jnp.float32)))[0]
@@ -280,7 +307,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarra
                           "bin_correlation_factor": corr, "effective_segments": s_eff,
                           "gauss_newton": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"),
                                                    map(float, parts["gauss_newton_std"] * scale))),
-                          "finer_step_shift": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, shift * scale)))},
+                          "finer_step_shift": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, shift * scale))),
+                          "remaining_step": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, short * scale)))},
             "record_noise_dB": float(noise_db)}
     return FineResult(theta, std_z * scale, psd, info, table)
 
@@ -293,7 +321,8 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     The fine model runs at the converged step; its band statistics at the coarse optimum give the
     offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model matches the
     measured statistics minus o (an additive, zeroth-order correction of the coarse model).  The
-    std is the last grid's spread with the coarse-vs-fine difference in quadrature.
+    std has the last grid's spread, the statistics' misfit (:func:`statistics_std`) and the
+    coarse-vs-fine difference in quadrature.
     """
     from .friction import RailSimulator, grid_search
 
@@ -312,7 +341,8 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds, progress=progress,
                                      state=state, key="fine_grid", target=target, label=label)
     psd = np.asarray(fine.psd(jnp.asarray(theta[None], jnp.float32)))[0]
-    std = np.sqrt(grid_std**2 + (theta - theta_c) ** 2)
+    stat_std = statistics_std(coarse_sim, theta, target, span)
+    std = np.sqrt(grid_std**2 + stat_std**2 + (theta - theta_c) ** 2)
     table = None
     if compare:
         reporting = _label(fine_model, fine.dt_s)
@@ -329,6 +359,7 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
             "coarse": dict(zip(names, map(float, theta_c))),
             "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
             "std_parts": {"grid_spread": dict(zip(names, map(float, grid_std))),
+                          "statistics_misfit": dict(zip(names, map(float, stat_std))),
                           "coarse_vs_fine": dict(zip(names, map(float, np.abs(theta - theta_c))))},
             "statistics_offset_dB": offset.tolist(), "coarse_std": dict(zip(names, map(float, coarse_std)))}
     return FineResult(theta, std, psd, info, table)

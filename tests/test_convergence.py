@@ -1,0 +1,106 @@
+"""The time step by convergence, and the Welch statistics behind it and behind the fit's std."""
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from fitting.fidelity import broyden_descent, fit_std, parameter_shift, statistics_std
+from jaxchain import FrictionParams, build_model, load_params, load_rig
+from jaxchain.convergence import TOLERANCE, converged_time_step, record_statistics
+from jaxchain.params import ParameterSet
+from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
+
+
+def test_hann_constants_are_the_closed_forms():
+    # Hann at 50 % overlap: adjacent segments correlate by (Σ w(n) w(n + N/2) / Σ w²)² = (1/6)²; bins by 4/9, 1/36
+    assert welch_effective_segments(9, hann(512), 256) == pytest.approx(9 / (1 + 2 * (8 / 9) / 36))
+    assert bin_correlation_factor(hann(512)) == pytest.approx(1 + 2 * (4 / 9 + 1 / 36))
+
+
+def test_effective_segments_match_the_scatter_of_welch_estimates_of_white_noise():
+    rng = np.random.default_rng(0)
+    n, S = 128, 9
+    x = rng.normal(size=(4000, n * (S + 1) // 2))
+    _, p = signal.welch(x, nperseg=n, axis=-1)  # scipy: Hann, 50 % overlap
+    rel_var = np.var(p[:, 10:50], axis=0).mean() / np.mean(p[:, 10:50]) ** 2
+    assert 1 / rel_var == pytest.approx(welch_effective_segments(S, hann(n), n // 2), rel=0.05)
+    adjacent = np.mean([np.corrcoef(p[:, k], p[:, k + 1])[0, 1] for k in range(10, 50)])
+    # averaging S periodograms keeps the bins' correlation: ρ₁ = 4/9 for Hann
+    assert adjacent == pytest.approx(4 / 9, abs=0.03)
+
+
+def test_record_statistics_are_the_rms_and_the_band_rms():
+    fs, rng = 500.0, np.random.default_rng(1)
+    t = np.arange(int(12 * fs)) / fs
+    x = np.stack([0.3 * np.sin(2 * np.pi * 40.0 * t) + rng.normal(scale=0.01, size=t.size),
+                  0.5 * np.sin(2 * np.pi * 3.0 * t)], axis=1)
+    stats, err = record_statistics(x, fs, 2.0)
+    after = x[int(2 * fs):]
+    np.testing.assert_allclose(stats[:, 0], np.sqrt(np.mean((after - after.mean(0)) ** 2, 0)), rtol=0.02)
+    assert stats[0, 4] == pytest.approx(0.3 / np.sqrt(2), rel=0.03)  # the 40 Hz line is in 30–60 Hz
+    assert stats[1, 1] == pytest.approx(0.5 / np.sqrt(2), rel=0.03)  # the 3 Hz line in 0.5–5 Hz
+    assert np.all(err[:, 0] < 0.01 * stats[:, 0])  # a steady sine: segments agree
+
+
+def test_stick_slip_step_converges_on_halving():
+    rig = load_rig()
+    base = load_params()
+    pset = ParameterSet(base.material, {"B": FrictionParams(0.26, -0.2, 1e-4)}, base.drive)
+    p = pset.for_run(0.15, 50.0, "B", 12)
+    c = converged_time_step(build_model(rig, 18), p, duration_s=8.0, run_in_s=3.0, max_halvings=3)
+    assert c.converged
+    i = c.steps_s.index(c.dt_s)
+    a, b, ea, eb = c.statistics[i], c.statistics[i + 1], c.errors[i], c.errors[i + 1]
+    beyond = np.abs(a - b) > 2 * np.hypot(ea, eb)
+    assert np.all(np.abs(a - b)[beyond] < TOLERANCE * b[beyond])  # at the chosen step: < 5 % beyond the noise
+    if i > 0:  # a coarser step was refused: its halving moved a statistic by more, beyond the noise
+        a0, b0 = c.statistics[0], c.statistics[1]
+        moved = (np.abs(a0 - b0) > 2 * np.hypot(c.errors[0], c.errors[1])) & (np.abs(a0 - b0) >= TOLERANCE * b0)
+        assert moved.any()
+    assert c.stability_dt_s == c.steps_s[0] and "dt = " in c.reason
+
+
+def test_broyden_descent_reaches_the_least_squares_optimum_of_a_linear_problem():
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(40, 3))
+    y = A @ np.array([1.0, -2.0, 0.5]) + rng.normal(scale=0.1, size=40)
+    res = lambda z: (z @ A.T - y[None])  # noqa: E731  (1, 3) → (1, 40)
+    jac = lambda z: A[None] * (1 + 0.1 * rng.normal(size=A.shape))[None]  # noqa: E731  a 10 % wrong first Jacobian
+    out = broyden_descent(res, jac, np.zeros(3), iterations=30)
+    best = np.linalg.lstsq(A, y, rcond=None)[0]
+    optimum = np.sum((A @ best - y) ** 2)
+    assert out.cost == pytest.approx(np.sum(res(out.z[None]) ** 2))
+    assert out.cost < optimum * 1.001 and np.sum(y**2) > 100 * optimum  # reached it, and there was a way to go
+    np.testing.assert_allclose(out.z, best, atol=0.02)
+
+
+def test_std_parts_against_the_textbook_formulas():
+    rng = np.random.default_rng(3)
+    J, r = rng.normal(size=(200, 2)), rng.normal(scale=0.5, size=200)
+    std, cov, parts = fit_std(J, r, 200, 2.0)
+    s2 = r @ r / (100 - 2)  # n_eff = 200 bins / factor 2
+    np.testing.assert_allclose(cov, s2 * np.linalg.inv(J.T @ J), rtol=1e-6)
+    r2 = r + J @ np.array([0.1, -0.2])  # a finer model whose residuals differ along J
+    shift = parameter_shift(J, r, r2)
+    np.testing.assert_allclose(shift, [-0.1, 0.2], atol=1e-9)
+    std2, _, _ = fit_std(J, r, 200, 2.0, shift)
+    np.testing.assert_allclose(std2, np.sqrt(std**2 + shift**2))
+
+
+def test_statistics_std_of_a_linear_statistics_model_is_the_least_squares_one():
+    rng = np.random.default_rng(4)
+    S, noise = rng.normal(size=(12, 2)), rng.normal(scale=0.3, size=12)
+
+    class Linear:  # statistics (B = 4 runs × 3 bands) linear in (μ0, G); H held
+        def psd(self, theta):
+            return np.asarray(theta)[:, :2] @ S.T
+
+        def statistics_db(self, psd):
+            return np.asarray(psd).reshape(len(psd), 4, 3)
+
+    theta = np.array([0.2, -0.1, 1e-4])
+    target = (theta[:2] @ S.T + noise).reshape(4, 3)
+    std = statistics_std(Linear(), theta, target, np.array([0.01, 0.05, 0.0]))
+    cov = noise @ noise / (12 - 2) * np.linalg.inv(S.T @ S)
+    np.testing.assert_allclose(std[:2], np.sqrt(np.diag(cov)), rtol=1e-4)
+    assert std[2] == 0.0
