@@ -1,5 +1,6 @@
 """The time step by convergence, and the Welch statistics behind it and behind the fit's std."""
 
+import jax
 import numpy as np
 import pytest
 from scipy import signal
@@ -46,8 +47,9 @@ def test_stick_slip_step_converges_on_halving():
     rig = load_rig()
     base = load_params()
     pset = ParameterSet(base.material, {"B": FrictionParams(0.26, -0.2, 1e-4)}, base.drive)
-    p = pset.for_run(0.15, 50.0, "B", 12)
-    c = converged_time_step(build_model(rig, 18), p, duration_s=8.0, run_in_s=3.0, max_halvings=3)
+    runs = [pset.for_run(v, m, "B", 12) for v, m in ((0.08, 50.0), (0.15, 10.0), (0.22, 50.0))]
+    p = jax.tree_util.tree_map(lambda *x: np.array([float(np.asarray(a)) for a in x]), *runs)  # leaves (3,)
+    c = converged_time_step(build_model(rig, 10), p, duration_s=8.0, run_in_s=3.0, max_halvings=3)
     assert c.converged
     i = c.steps_s.index(c.dt_s)
     a, b, ea, eb = c.statistics[i], c.statistics[i + 1], c.errors[i], c.errors[i + 1]
