@@ -9,6 +9,7 @@ from fitting.fidelity import broyden_descent, fit_std, parameter_shift, statisti
 from jaxchain import FrictionParams, build_model, load_params, load_rig
 from jaxchain.convergence import TOLERANCE, converged_time_step, record_statistics
 from jaxchain.params import ParameterSet
+from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
 
 
@@ -106,3 +107,31 @@ def test_statistics_std_of_a_linear_statistics_model_is_the_least_squares_one():
     cov = noise @ noise / (12 - 2) * np.linalg.inv(S.T @ S)
     np.testing.assert_allclose(std[:2], np.sqrt(np.diag(cov)), rtol=1e-4)
     assert std[2] == 0.0
+
+
+def test_broyden_descent_resumes_where_it_was_interrupted(tmp_path):
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(30, 3))
+    y = A @ np.array([0.5, 1.0, -1.0]) + rng.normal(scale=0.1, size=30)
+    J0 = A * (1 + 0.1 * rng.normal(size=A.shape))
+    calls = {"n": 0}
+
+    def res(z, fail_at=None):
+        calls["n"] += 1
+        if calls["n"] == fail_at:
+            raise KeyboardInterrupt
+        return z @ A.T - y[None]
+
+    jac = lambda z: J0[None]  # noqa: E731
+    whole = broyden_descent(res, jac, np.zeros(3), iterations=8)
+    fp = Fingerprint.of("test", options={"case": 5})
+    assert whole.iterations >= 3
+    stop = calls["n"] + 3  # the start and two iterations, then an interruption
+    with pytest.raises(KeyboardInterrupt):
+        broyden_descent(lambda z: res(z, fail_at=stop), jac, np.zeros(3), iterations=8,
+                        state=ResumeState(tmp_path / "s.json", fp))
+    saved = ResumeState(tmp_path / "s.json", fp).get("fine")
+    assert 0 < saved["iteration"] < 8  # it stopped half-way, with its iterations saved
+    resumed = broyden_descent(res, jac, np.zeros(3), iterations=8, state=ResumeState(tmp_path / "s.json", fp))
+    np.testing.assert_allclose(resumed.z, whole.z, rtol=1e-12)
+    assert resumed.iterations == whole.iterations
