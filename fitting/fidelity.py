@@ -218,15 +218,24 @@ class FineResult:
     table: pd.DataFrame | None
 
 
-def converged_step(fine_model, data, spec, theta, state: ResumeState | None, key: str, max_halvings: int) -> dict:
-    """The fine model's step for the rail's runs at theta (:func:`jaxchain.convergence.converged_time_step`), kept."""
+def converged_step(fine_model, data, spec, theta, theta_range, state: ResumeState | None, key: str,
+                   max_halvings: int) -> dict:
+    """The fine model's step for the rail's runs at theta (:func:`jaxchain.convergence.converged_time_step`), kept.
+
+    Halved from the stability step of the whole ``theta_range`` (the simulator's), so that every
+    candidate the fine stage simulates is stable at the chosen step.
+    """
     from jaxchain.convergence import converged_time_step
+    from jaxchain.simulate import choose_time_step
 
     saved = None if state is None else state.get(key)
     if saved is None:
-        p = jax.tree_util.tree_map(np.asarray, spec.params(data.runs, jnp.asarray(np.atleast_2d(theta), jnp.float32)))
-        saved = converged_time_step(fine_model, p, duration_s=CONVERGENCE_RUN_S, run_in_s=CONVERGENCE_RUN_IN_S,
-                                    max_halvings=max_halvings, effects=spec.effects).to_json()
+        as_params = lambda t: jax.tree_util.tree_map(  # noqa: E731
+            np.asarray, spec.params(data.runs, jnp.asarray(np.atleast_2d(t), jnp.float32)))
+        start = choose_time_step(fine_model, as_params(theta_range))[0]
+        saved = converged_time_step(fine_model, as_params(theta), duration_s=CONVERGENCE_RUN_S,
+                                    run_in_s=CONVERGENCE_RUN_IN_S, max_halvings=max_halvings, effects=spec.effects,
+                                    start_dt_s=start).to_json()
         if state is not None:
             state[key] = saved
     return saved
@@ -260,7 +269,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarra
 
     spec = coarse_sim.spec
     scale = spec.scale
-    conv = converged_step(fine_model, fit_data, spec, theta_c, state, "fine_step", max_halvings=2)
+    conv = converged_step(fine_model, fit_data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2)
     fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"])
     label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)}"
     res, jac = scaled_residuals(fine, prior, prior_weight)
@@ -327,7 +336,7 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     from .friction import RailSimulator, grid_search
 
     spec = coarse_sim.spec
-    conv = converged_step(fine_model, data, spec, theta_c, state, "fine_step", max_halvings=2)
+    conv = converged_step(fine_model, data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2)
     fine = RailSimulator(fine_model, data, spec, theta_range, dt_s=conv["dt_s"])
     saved = None if state is None else state.get("fine_offset")
     if saved is None:

@@ -106,22 +106,24 @@ def significant_change(a, se_a, b, se_b) -> float:
 
 def converged_time_step(model: ChainModel, p: ModelParams, *, duration_s: float, run_in_s: float,
                         tolerance: float = TOLERANCE, max_halvings: int = 3, effects: frozenset[str] = frozenset(),
-                        float64: bool = False) -> StepConvergence:
+                        float64: bool = False, start_dt_s: float | None = None) -> StepConvergence:
     """The largest step, from the stability step down by halving, whose halving moves no statistic by ≥ tolerance.
 
     Each rung simulates ``duration_s`` of every variant of ``p`` (leaves (B,)) from rest and compares
     :func:`record_statistics` after ``run_in_s`` with the rung above.  A difference within twice its
     standard error is the record's own variability (a chaotic record is another realisation at another
     step), not the step's; only larger ones count against the tolerance.  If no halving within
-    ``max_halvings`` converges, the finest step is returned with ``converged`` false.
+    ``max_halvings`` converges, the finest step is returned with ``converged`` false.  ``start_dt_s``:
+    the step to halve from instead of ``p``'s stability step (a fit's, stable over its whole range).
     """
     fs = model.rig.sample_rate_hz
-    dt0 = choose_time_step(model, p)[0]
+    dt0 = choose_time_step(model, p, start_dt_s)[0]
     samples = int(round(duration_s * fs))
     steps, stats, errs, changes, raw = [], [], [], [], []
     for i in range(max_halvings + 1):
         dt = dt0 / 2**i
-        rec = run_model(model, p, duration_s, dt_s=None if i == 0 else dt, float64=float64, progress=False,
+        rec = run_model(model, p, duration_s, dt_s=None if i == 0 and start_dt_s is None else dt, float64=float64,
+                        progress=False,
                         effects=effects).record
         s, e = record_statistics(rec.accel_m_s2.to_numpy().reshape(-1, samples).T, fs, run_in_s)
         steps.append(dt)
