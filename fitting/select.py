@@ -28,6 +28,8 @@ from typing import TypeVar
 
 import numpy as np
 
+from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
+
 T = TypeVar("T")
 
 
@@ -36,30 +38,18 @@ def bic(rss: float, n: float, k: int) -> float:
     return n * math.log(max(rss, 1e-300) / n) + k * math.log(n)
 
 
-def hann_window(segment: int) -> np.ndarray:
-    """The periodic Hann window of :func:`fitting.spectra.welch_psd`, (segment,)."""
-    return 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(segment) / segment)
+def welch_dof(samples: int, segment: int) -> float:
+    """Degrees of freedom ν = 2·S_eff of a Welch PSD bin: Hann segments of ``segment`` samples, 50 %
+    overlap, over ``samples`` (S_eff: :func:`jaxchain.spectra.welch_effective_segments`)."""
+    step = segment // 2
+    segments = max(1, (samples - segment) // step + 1)
+    return 2.0 * welch_effective_segments(segments, hann(segment), step)
 
 
 def bin_correlation(segment: int) -> float:
-    """1 + 2·Σ_k ρ_k² of a Hann-windowed periodogram: ρ_k the correlation of DFT bins k apart
-    (|DFT(w²)|_k / Σw²; for Hann ρ_1 = 2/3, ρ_2 = 1/6, so 35/18 ≈ 1.94): how many bins carry
-    one independent value."""
-    w2 = hann_window(segment) ** 2
-    rho = np.abs(np.fft.rfft(w2))[1:] / w2.sum()
-    return float(1.0 + 2.0 * np.sum(rho**2))
-
-
-def welch_dof(samples: int, segment: int) -> float:
-    """Degrees of freedom ν of a Welch PSD bin: Hann segments of ``segment`` samples, 50 % overlap,
-    over ``samples``; ν = 2K/(1 + 2Σ_j (1 − j/K)·ρ(j)²), ρ(j) the window's overlap correlation
-    (Welch 1967; ρ(1) = 1/6 for Hann at 50 %)."""
-    w = hann_window(segment)
-    step = segment // 2
-    k = max(1, (samples - segment) // step + 1)
-    lags = range(1, min(k, -(-segment // step)))  # segments j apart overlap while j·step < segment
-    rho = {j: float(np.dot(w[j * step:], w[:segment - j * step]) / np.dot(w, w)) for j in lags}
-    return 2.0 * k / (1.0 + 2.0 * sum((1 - j / k) * r**2 for j, r in rho.items()))
+    """How many adjacent bins of a Hann-windowed periodogram of ``segment`` samples carry one independent
+    value (:func:`jaxchain.spectra.bin_correlation_factor`; 35/18 ≈ 1.94)."""
+    return bin_correlation_factor(hann(segment))
 
 
 def spectral_n_eff(weights: np.ndarray, segment: int) -> float:
