@@ -87,7 +87,8 @@ def case(command: str, work: Path) -> list[str]:
         return ["fit-hysteresis", str(ds), "--starts", "8", "--batch-starts", "2"]
     if command == "fit-friction":
         return ["fit-friction", str(ds), "--segment-links", "90", "--rails", "A", "--starts", "2",
-                "--iterations", "1", "--run-in", "2", "--fit-speed-from", "0.1"]
+                "--iterations", "1", "--run-in", "2", "--fit-speed-from", "0.1",
+                "--fine-segment-links", "45", "--fine-iterations", "1", "--no-compare"]  # a short ladder
     return ["close-loop", str(ds), "--segment-links", "90", "--run-in", "2", "--friction-iterations", "1",
             "--effect-iterations", "1", "--max-effects", "1"]
 
