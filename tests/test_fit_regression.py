@@ -3,7 +3,9 @@
 tests/fixtures/fit_regression.json holds the results of the small fits of
 tests/_fit_regression_cases.py as the pre-refactor code (commit 8bec030)
 computed them, with the command that made it; here the current code runs the
-same fits.  The material diagnosis is no longer compared: F⁺ of k1, d2 became the
+same fits.  An entry rewritten since says so in ``updated`` (commit and reason):
+the friction entry was remade when the time step became a traced value, which
+changes float32 rounding, not the fitting code.  The material diagnosis is no longer compared: F⁺ of k1, d2 became the
 element's total force and effects are accepted on held-out tests (issues 13, 14),
 which change its results by design; tests/test_material_effects.py checks it
 against the truth instead.  Tolerances: p1–p5 to 1e-6 relative, the spectral fits to 1e-4
