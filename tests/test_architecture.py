@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fitting.close_loop import candidate_of
+from fitting.close_loop_candidates import candidate_of
 from fitting.tensile import element_strain, force_history
 from jaxchain import build_model, cli, effects, load_params, load_rig
 from jaxchain.effects import REGISTRY, Effect, Parameter, TensileTerm, register, unregister

@@ -10,15 +10,9 @@ others, which the data lack.
 import numpy as np
 import pytest
 
-from fitting.close_loop import (
-    CloseLoopConfig,
-    _psd_and_errors,
-    _RunModel,
-    candidate_of,
-    judge_candidate,
-    predicted_lines,
-    split_runs,
-)
+from fitting.close_loop import CloseLoopConfig, _psd_and_errors
+from fitting.close_loop_candidates import RunModel, candidate_of
+from fitting.close_loop_judge import judge_candidate, predicted_lines, split_runs
 from fitting.friction import friction_csv_start, prepare_rail
 from fitting.run_residuals import base_frequencies
 from fitting.select import RUN_RULE, bic, bin_correlation, spectral_n_eff, welch_dof
@@ -46,7 +40,7 @@ def test_a_fitted_candidate_whose_lines_are_absent_elsewhere_is_rejected(fixed_l
     ds = fixed_line
     model = build_model(ds.rig, K)
     pset = load_params()
-    current = _RunModel(pset.material, pset.drive, {"A": tuple(friction_csv_start(ds, "A"))}, frozenset(),
+    current = RunModel(pset.material, pset.drive, {"A": tuple(friction_csv_start(ds, "A"))}, frozenset(),
                         EffectParams())
     data = {"A": prepare_rail(ds, "A", RUN_IN_S, CFG.band)}
     base = _psd_and_errors(model, data["A"], current.spec("A"))[0]
