@@ -65,7 +65,8 @@ def predicted_lines(d: RailRuns, psd_without: np.ndarray, psd_with: np.ndarray, 
     there (best of ±1 bin) stands at least half the predicted rise above the model without it.
 
     Args:
-        psd_without, psd_with: simulated PSD (B, F) of the rail's runs.
+        psd_without: simulated PSD (B, F) of the rail's runs without the candidate.
+        psd_with: the same with it.
         at_hz: (B,) where each run's predicted line is (:data:`LINE_HZ`): the strongest rise within
             ±1 bin of it, instead of the strongest anywhere (which may be a resonance it excites).
     """
