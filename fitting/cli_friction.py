@@ -65,7 +65,8 @@ def _run(args: argparse.Namespace) -> int:
     from jaxchain.rig import load_dataset
     from jaxchain.simulate import cached_model
 
-    from .friction import fit_friction, friction_figures, loss_landscape_figure
+    from .friction import fit_friction
+    from .friction_figures import friction_figures, loss_landscape_figure
 
     ds = load_dataset(args.dataset)  # validate everything before anything is written
     pset = load_params(args.params)

@@ -39,6 +39,7 @@ from jaxchain.resume import Fingerprint, ResumeState
 
 from ._lm import gauss_newton_covariance, lm_scan, sum_of_squares
 from .hysteresis_data import HysteresisData, load_hysteresis
+from .hysteresis_uncertainty import cluster_robust_covariance, ramp_clusters
 from .tensile import SMOOTHING_METHODS, drive_displacement, element_strain, force_history
 
 PARAMETERS = ("p1", "p2", "p3", "p4", "p5")
@@ -484,52 +485,6 @@ def fit_hysteresis(
     holder = results[best // size]  # the batch of the best start holds its residuals and Jacobian
     return _result(problem, theta[best], holder["r"], holder["jac"], cost / problem.n_samples, adam_mse,
                    compile_time, fit_time, fit_cpu)
-
-
-def ramp_clusters(problem: HysteresisProblem, width: int | None = None) -> np.ndarray:
-    """The crosshead ramp of every padded sample, shape (T·width,): one label per test, cycle and branch
-    (:func:`fitting.material.residuals.branch_and_cycle`); padding gets its own labels.
-
-    Args:
-        problem: the tests; width: the padded record length (default the problem's own)."""
-    from .material.residuals import branch_and_cycle
-
-    width = problem.mask.shape[1] if width is None else width
-    labels = np.empty((problem.mask.shape[0], width), np.int64)
-    for i, d in enumerate(problem.drive_displacement_m):
-        loading, cycle = branch_and_cycle(np.asarray(d))
-        ramp = 2 * cycle + (~loading)
-        labels[i, : ramp.size] = ramp
-        labels[i, ramp.size:] = -1
-    offsets = (np.arange(problem.mask.shape[0]) * (2 * width + 2))[:, None]
-    return (labels + 1 + offsets).ravel()
-
-
-def cluster_robust_covariance(jacobian: np.ndarray, residual: np.ndarray, clusters: np.ndarray) -> np.ndarray:
-    """Covariance of θ, robust to residuals correlated within clusters (the crosshead ramps).
-
-    The sandwich (JᵀJ)⁻¹·(Σ_c g_c g_cᵀ)·(JᵀJ)⁻¹·C/(C − 1), g_c = Σ_{t∈c} J_tᵀ r_t over the samples
-    of cluster c (Liang & Zeger 1986; C clusters).  For white residuals it has the expectation of
-    the Gauss–Newton σ²(JᵀJ)⁻¹; where the residual is correlated along a ramp — the displacement
-    noise passing through the fitted ramps, or a model error that is smooth in time — it counts
-    each ramp as the one piece of evidence it is, not as its n samples.
-
-    Args:
-        jacobian: ∂r/∂θ at the optimum, shape (M, k).
-        residual: r there, shape (M,).
-        clusters: an integer label per row, shape (M,).
-
-    Returns:
-        The covariance of θ, shape (k, k).
-    """
-    jac = np.asarray(jacobian, float)
-    scores = jac * np.asarray(residual, float)[:, None]
-    labels, index = np.unique(clusters, return_inverse=True)
-    g = np.zeros((labels.size, jac.shape[1]))
-    np.add.at(g, index, scores)
-    used = int(np.count_nonzero(np.any(g != 0.0, axis=1)))
-    bread = np.linalg.pinv(jac.T @ jac)
-    return bread @ (g.T @ g) @ bread * (used / max(used - 1, 1))
 
 
 def _result(

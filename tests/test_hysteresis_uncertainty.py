@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from fitting._lm import gauss_newton_covariance
-from fitting.hysteresis import cluster_robust_covariance
+from fitting.hysteresis_uncertainty import cluster_robust_covariance
 
 
 def _experiment(correlated: bool, trials: int = 400, clusters: int = 60, size: int = 40, seed: int = 0):

@@ -17,14 +17,9 @@ from jaxchain.effects import EFFECT_FIELDS, REGISTRY
 from jaxchain.params import EffectParams, ZenerParams
 
 from .._lm import lm_scan
-from ..hysteresis import (
-    DEFAULT_GUESS,
-    HysteresisProblem,
-    cluster_robust_covariance,
-    ramp_clusters,
-    value_and_jacobian,
-)
+from ..hysteresis import DEFAULT_GUESS, HysteresisProblem, value_and_jacobian
 from ..hysteresis import _as_vector as _vector
+from ..hysteresis_uncertainty import cluster_robust_covariance, ramp_clusters
 from ..select import bic
 from ..tensile import force_history, material_effects
 
@@ -207,7 +202,7 @@ class EffectFit:
         n_samples: number of samples n.
         n_params: number of fitted parameters k.
         effect_std: standard deviations of the effects' reported parameters, {name: {param: std}}, SI:
-            cluster-robust over the crosshead ramps (:func:`fitting.hysteresis.cluster_robust_covariance`).
+            cluster-robust over the crosshead ramps (:func:`fitting.hysteresis_uncertainty.cluster_robust_covariance`).
         starts: number of starts; start_rss_N2: the final RSS of every start.
         fit_time_s: wall time of the fit (compilation included).
         params_std: standard deviations of p1–p5 the same way, {field of ZenerParams: std}, SI.
