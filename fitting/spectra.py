@@ -22,6 +22,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxchain.spectra import hann
+
 REST_S = 0.15
 """Length of the record's start used for the noise floor (the chain has not broken away yet)."""
 
@@ -44,7 +46,7 @@ def welch_psd(x, fs: float, segment: int, axis_time: int = 0):
     T = x.shape[0]
     step = segment // 2
     starts = np.arange(0, T - segment + 1, step)
-    window = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(segment) / segment)
+    window = hann(segment)
     idx = starts[:, None] + np.arange(segment)[None, :]
     seg = x[idx]  # (S, segment, B)
     seg = seg - seg.mean(axis=1, keepdims=True)
