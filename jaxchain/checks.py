@@ -23,7 +23,7 @@ MAX_STEPS_PER_SAMPLE = 4096
 """A forced time step finer than 1/4096 of the sensor period is refused (the run would not end)."""
 
 CLI_OPTIONS = {"speed_m_s": "--speed", "load_kg": "--load", "teeth": "--teeth", "rail": "--rail",
-               "duration_s": "--duration", "dt_s": "--dt", "segment_links": "--segment-links"}
+               "duration_s": "--duration", "time_step": "--time-step", "segment_links": "--segment-links"}
 """The Python API's names of the run conditions → the options of ``jaxchain simulate``."""
 
 

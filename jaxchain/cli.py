@@ -22,7 +22,10 @@ def _add_simulate(sub) -> None:
     p.add_argument("--duration", type=float, default=60.0, help="simulated time, s (default 60, at most 3600)")
     p.add_argument("--segment-links", type=int, default=1, help="links per segment of the reduced model (1: full)")
     p.add_argument("--params", type=Path, default=None, help="params.toml (DATA.md); default: built-in")
-    p.add_argument("--dt", type=float, default=None, help="force a time step, s (refused beyond the stability limit)")
+    p.add_argument("--time-step", default="converged", metavar="converged|stable|SECONDS",
+                   help="converged (default: halve the stability step until the RMS and band levels move < 5 %% "
+                        "on halving, on a probe of up to 10 s), stable (the stability step) or a step in s "
+                        "(refused beyond the stability limit)")
     p.add_argument("--float64", action="store_true", help="simulate in double precision")
     p.add_argument("--out", type=Path, default=None, help="CSV: time_s, accel_m_s2, speed_m_s, drive_force_N")
     p.add_argument("--plot", type=Path, default=None, help="PNG: acceleration, speed and spectrum")
@@ -54,10 +57,10 @@ def _simulate(args) -> int:
                          "give --run RUN_ID (with --dataset), or --speed and --load (and --rail, --teeth)")
     try:  # InputError's API names become the options' names in main
         res = simulate(args.dataset, args.params, run=run, speed_m_s=args.speed, load_kg=args.load, rail=args.rail,
-                       teeth=args.teeth, duration_s=args.duration, segment_links=args.segment_links, dt_s=args.dt,
-                       float64=args.float64)
+                       teeth=args.teeth, duration_s=args.duration, segment_links=args.segment_links,
+                       time_step=args.time_step, float64=args.float64)
     except UnstableTimeStepError as exc:
-        raise InputError("--dt", str(exc).replace("dt_s", "--dt")) from None
+        raise InputError("--time-step", str(exc).replace("time_step", "--time-step")) from None
     rec = res.record
     if args.out:
         write_csv_atomic(rec[["time_s", "accel_m_s2", "speed_m_s", "drive_force_N"]], args.out)
@@ -70,6 +73,9 @@ def _simulate(args) -> int:
         save_figure_atomic(fig, args.plot)
         print(f"wrote {args.plot}")
     after = rec[rec.time_s >= min(20.0, rec.time_s.iloc[-1] / 2)]
+    step = res.time_step
+    assert step is not None  # simulate says which step it took
+    print(f"time step ({step.rule}): {step.reason}")
     print(f"dt = {res.dt_s:.3g} s (limit {res.step_limit_s:.3g} s), {res.model.segments} segments; "
           f"after run-in: mean speed {after.speed_m_s.mean():.4f} m/s, RMS acceleration "
           f"{after.accel_m_s2.std():.4g} m/s², mean drive force {after.drive_force_N.mean():.1f} N")

@@ -21,6 +21,7 @@ from scipy import signal
 from tqdm.auto import tqdm
 
 from . import checks, hosts
+from .convergence import TimeStepChoice, choose_step
 from .drive import meshing_frequency
 from .engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
 from .errors import InputError
@@ -66,12 +67,14 @@ class EnsembleResult:
         frequency_Hz: spectrum frequencies, shape (F,).
         psd: acceleration PSD after run-in, (m/s²)²/Hz, shape (B, F), row i = variant i.
         dt_s: the common integration step.
+        time_step: from :func:`ensemble`, which step it used and why (:class:`TimeStepChoice`); else None.
     """
 
     metrics: pd.DataFrame
     frequency_Hz: np.ndarray
     psd: np.ndarray
     dt_s: float
+    time_step: TimeStepChoice | None = None
 
 
 def variant_params(pset: ParameterSet, base: dict, variants: pd.DataFrame) -> ModelParams:
@@ -208,11 +211,17 @@ def run_ensemble(model: ChainModel, p: ModelParams, duration_s: float, *, run_in
 def ensemble(variants: pd.DataFrame, rig: Rig | str | None = None, params: ParameterSet | str | None = None, *,
              speed_m_s: float = 0.22, load_kg: float = 50.0, rail: str | None = None, teeth: float | None = None,
              duration_s: float = 60.0, run_in_s: float = 20.0, segment_links: int = RECOMMENDED_SEGMENT_LINKS,
-             float64: bool = False, chunk: int = DEFAULT_CHUNK, progress: bool = True) -> EnsembleResult:
+             float64: bool = False, chunk: int = DEFAULT_CHUNK, progress: bool = True,
+             time_step: str | float = "converged") -> EnsembleResult:
     """Simulate every row of ``variants`` (columns: :data:`VARIANT_COLUMNS`) over a base run.
 
+    ``time_step``: 'converged' (default: the step by convergence of the few variants that bound the
+    ensemble, :func:`jaxchain.convergence.choose_step`, for all), 'stable' (the stability step of the
+    stiffest variant) or a step in s.
+
     Returns:
-        :class:`EnsembleResult`: ``metrics`` has the variant table's columns first.
+        :class:`EnsembleResult`: ``metrics`` has the variant table's columns first; ``time_step``
+        says which step was used and why.
     """
     rig_obj = rig if isinstance(rig, Rig) else load_rig(rig)
     pset = params if isinstance(params, ParameterSet) else load_params(params)
@@ -222,7 +231,10 @@ def ensemble(variants: pd.DataFrame, rig: Rig | str | None = None, params: Param
     p = variant_params(pset, base, variants)
     from .simulate import cached_model
 
-    res = run_ensemble(cached_model(rig_obj, segment_links), p, duration_s, run_in_s=run_in_s, float64=float64,
-                       chunk=chunk, progress=progress)
+    model = cached_model(rig_obj, segment_links)
+    choice = choose_step(model, p, time_step, duration_s=checks.duration("duration_s", duration_s,
+                                                                        rig_obj.sample_rate_hz), float64=float64)
+    res = run_ensemble(model, p, duration_s, run_in_s=run_in_s, float64=float64, chunk=chunk, progress=progress,
+                       dt_s=choice.dt_s)
     metrics = pd.concat([variants, res.metrics], axis=1)
-    return dataclasses.replace(res, metrics=metrics)
+    return dataclasses.replace(res, metrics=metrics, time_step=choice)

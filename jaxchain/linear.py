@@ -141,7 +141,12 @@ def natural_frequencies(model: ChainModel, p: ModelParams, modes: int = 5, varia
 
 
 def highest_angular_frequency(model: ChainModel, p: ModelParams) -> float:
-    """Upper bound of the chain's highest eigen-angular-frequency ω_max, rad/s, over all variants.
+    """Upper bound of the chain's highest eigen-angular-frequency ω_max, rad/s, over all variants."""
+    return float(np.max(angular_frequency_bounds(model, p)))
+
+
+def angular_frequency_bounds(model: ChainModel, p: ModelParams) -> np.ndarray:
+    """Upper bound of each variant's highest eigen-angular-frequency ω_max, rad/s, (B,).
 
     Gershgorin bound of M⁻¹K for the stiffest element (k1 + k2 at 1.5× the
     steady peak tension + 20 N, plus the ``maxwell2`` arm's k3 and the
@@ -157,7 +162,7 @@ def highest_angular_frequency(model: ChainModel, p: ModelParams) -> float:
     k = (s1 * (m.p1_N_per_m + m.p2_N_per_m + m.p4_per_m * peak) + stiffening
          + np.maximum(fx.maxwell2_k_N_per_m, 0.0)) / model.segment_links
     w2 = (4.0 * k + model.segment_links * q.drive.k_D_N_per_m) / model.mass_kg
-    return float(np.sqrt(np.max(w2)))
+    return np.sqrt(np.ravel(w2))
 
 
 def stable_step_limit(model: ChainModel, p: ModelParams) -> float:

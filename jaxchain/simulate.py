@@ -1,7 +1,8 @@
 """``simulate``: one conveyor run (or a batch of variants) from rest, as a DataFrame.
 
-The time step follows from the chain's highest eigenfrequency; the run is
-advanced in compiled chunks of simulated time so that a progress bar can
+The stable time step follows from the chain's highest eigenfrequency; ``simulate``
+by default takes the converged one (:func:`jaxchain.convergence.choose_step`). The
+run is advanced in compiled chunks of simulated time so that a progress bar can
 follow it and memory stays bounded.
 """
 
@@ -11,6 +12,7 @@ import dataclasses
 import functools
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +27,9 @@ from .model import ChainModel, build_model
 from .params import ModelParams, ParameterSet, load_params
 from .rig import Rig, Run, load_rig
 from .stepper import StepperConfig, TimeStep, advance, energies, initial_state, record, relaxation_is_small, time_step
+
+if TYPE_CHECKING:
+    from .convergence import TimeStepChoice
 
 CHUNK_S = 2.0
 """Simulated time per compiled chunk, s."""
@@ -48,6 +53,7 @@ class SimulationResult:
             'speed_m_s': (frames, n, B)}; else None.
         energy: with ``energy=True``, {'drive_work_J', 'friction_work_J', 'damper_loss_J',
             'kinetic_J', 'elastic_J'} each (B,); else None.
+        time_step: from :func:`simulate`, which step it used and why (:class:`TimeStepChoice`); else None.
     """
 
     record: pd.DataFrame
@@ -56,6 +62,7 @@ class SimulationResult:
     model: ChainModel
     fields: dict | None = None
     energy: dict | None = None
+    time_step: TimeStepChoice | None = None
 
 
 def cached_model(rig: Rig, segment_links: int) -> ChainModel:
@@ -90,12 +97,14 @@ def step_ladder(needed: float) -> int:
     return -(-n // (1 << e)) << e
 
 
-def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = None) -> tuple[float, int, float]:
+def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = None,
+                     name: str = "dt_s") -> tuple[float, int, float]:
     """The integration step: (dt, steps per sensor sample, stability limit).
 
     Without ``dt_s``: the sensor period over the :func:`step_ladder` rung of the
     steps that STEP_SAFETY × 2/ω_max needs.  A requested ``dt_s`` beyond the limit
-    is refused; one within it is rounded down to a whole number of steps per sample.
+    is refused (the message names the option ``name``); one within it is rounded
+    down to a whole number of steps per sample.
     """
     limit = 2.0 / highest_angular_frequency(model, p)
     period = 1.0 / model.rig.sample_rate_hz
@@ -106,7 +115,7 @@ def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = Non
         raise UnstableTimeStepError(
             f"time step {dt_s:.3g} s exceeds the stability limit {limit:.3g} s of this chain "
             f"(highest eigenfrequency {1 / (math.pi * limit):.4g} Hz for {model.segments} segments); "
-            f"use dt_s ≤ {limit:.3g} s, or leave it out to choose {STEP_SAFETY:g} of the limit"
+            f"use {name} ≤ {limit:.3g} s (the stability step is {STEP_SAFETY:g} of the limit)"
         )
     steps = max(1, math.ceil(period / dt_s - 1e-9))
     return period / steps, steps, limit
@@ -232,7 +241,7 @@ def _run(model, p, duration_s, dt_s, float64, field_every, energy, progress, che
 def simulate(rig: Rig | str | None = None, params: ParameterSet | str | None = None, *,
              run: Run | str | None = None, speed_m_s: float | None = None, load_kg: float | None = None,
              rail: str | None = None, teeth: float | None = None, duration_s: float = 60.0,
-             segment_links: int = 1, dt_s: float | None = None, float64: bool = False,
+             segment_links: int = 1, time_step: str | float = "converged", float64: bool = False,
              field_every: int = 0, progress: bool | None = None) -> SimulationResult:
     """Simulate one conveyor run from rest.
 
@@ -244,13 +253,17 @@ def simulate(rig: Rig | str | None = None, params: ParameterSet | str | None = N
             (teeth default: the rig's drive; rail default: the first of the parameters).
         duration_s: simulated time, s.
         segment_links: K links per segment (1: the full model).
-        dt_s: force a time step (refused beyond the stability limit).
+        time_step: 'converged' (the default: the largest step from the stability step down by
+            halving whose halving moves the record's RMS and band levels by < 5 % beyond their
+            noise, on a probe of up to 10 s, :func:`jaxchain.convergence.choose_step`), 'stable'
+            (the stability step, no probe) or a step in s (refused beyond the stability limit).
         float64: simulate in double precision.
         field_every: also keep the force and speed of every segment every this many samples.
 
     Returns:
         :class:`SimulationResult`; its ``record`` has the columns of a measured record
-        (time_s, accel_m_s2) plus speed_m_s, drive_force_N, inlet_force_N.
+        (time_s, accel_m_s2) plus speed_m_s, drive_force_N, inlet_force_N; its ``time_step``
+        says which step was used and why.
     """
     dataset_dir = None if rig is None or isinstance(rig, Rig) else Path(rig)
     rig_obj = rig if isinstance(rig, Rig) else load_rig(rig)
@@ -269,4 +282,10 @@ def simulate(rig: Rig | str | None = None, params: ParameterSet | str | None = N
     teeth = teeth if teeth is not None else rig_obj.teeth
     p = pset.for_run(speed_m_s, load_kg, rail, teeth)
     model = cached_model(rig_obj, segment_links)
-    return run_model(model, p, duration_s, dt_s=dt_s, float64=float64, field_every=field_every, progress=progress)
+    from .convergence import choose_step  # it probes with run_model
+
+    duration_s = checks.duration("duration_s", duration_s, rig_obj.sample_rate_hz)
+    choice = choose_step(model, p, time_step, duration_s=duration_s, float64=float64)
+    res = run_model(model, p, duration_s, dt_s=choice.dt_s, float64=float64, field_every=field_every,
+                    progress=progress)
+    return dataclasses.replace(res, time_step=choice)

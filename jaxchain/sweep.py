@@ -5,7 +5,7 @@ grids (cartesian product), lists (zipped), or seeded random samples. The
 variants are cut into chunks; each finished chunk is written to
 ``DIR/chunks/`` at once (metrics as parquet, spectra as npz).
 ``DIR/manifest.json`` is a :mod:`jaxchain.resume` state, written once: the
-plan (variants, chunks, time step) and the fingerprint of the config, dataset
+plan (variants, chunks, the time step and why) and the fingerprint of the config, dataset
 and params files, the options and jaxchain's version. Running the same
 command again computes only the chunks whose files are missing; a DIR holding
 another sweep (other files, options or version) is refused naming what
@@ -31,6 +31,7 @@ Config format (TOML)::
     run_in_s = 10.0
     segment_links = 2
     float64 = false
+    time_step = "converged"          # or "stable", or a step in s (jaxchain.convergence.choose_step)
     chunk_variants = 256             # variants per saved chunk
 
     [grid]                           # cartesian product of the axes
@@ -63,18 +64,19 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from . import checks, hosts
+from .convergence import choose_step, parse_time_step
 from .ensemble import VARIANT_COLUMNS, run_ensemble, variant_params
-from .errors import DatasetError, InputError
+from .errors import DatasetError, InputError, UnstableTimeStepError
 from .io import write_npz_atomic, write_parquet_atomic
 from .model import RECOMMENDED_SEGMENT_LINKS, ChainModel
 from .params import ModelParams, ParameterSet, load_params
 from .resume import Fingerprint, ResumeState
 from .rig import MAX_MU, load_rig
-from .simulate import cached_model, choose_time_step
+from .simulate import cached_model
 
 RUN_DEFAULTS = {"speed_m_s": 0.22, "load_kg": 50.0, "rail": None, "teeth": None, "duration_s": 30.0,
                 "run_in_s": 10.0, "segment_links": RECOMMENDED_SEGMENT_LINKS, "float64": False,
-                "chunk_variants": 256}
+                "time_step": "converged", "chunk_variants": 256}
 
 MAX_VARIANTS = 10_000_000
 """A config that asks for more variants is refused (the variant table is built in memory)."""
@@ -116,7 +118,8 @@ RUN_CHECKS: dict[str, Callable[[str, Any], Any]] = {
                                                 unit="s"),
     "run_in_s": lambda name, x: checks.number(name, x, low=0.0, unit="s"),
     "segment_links": lambda name, x: checks.whole(name, x, low=1),
-    "float64": _flag, "chunk_variants": lambda name, x: checks.whole(name, x, low=1, high=MAX_VARIANTS),
+    "float64": _flag, "time_step": lambda name, x: parse_time_step(name, x, None),
+    "chunk_variants": lambda name, x: checks.whole(name, x, low=1, high=MAX_VARIANTS),
 }
 """The accepted values of the [run] keys (a ``None`` default is taken from the rig or the parameters)."""
 
@@ -277,6 +280,10 @@ def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bo
               restart: bool = False) -> pd.DataFrame:
     """Run (or resume) a sweep; returns all metrics once every chunk is done.
 
+    The step is chosen once, for all variants, by the config's ``time_step``
+    (:func:`jaxchain.convergence.choose_step`) and saved in the manifest; ``metrics.attrs['time_step']``
+    says which and why (:meth:`jaxchain.convergence.TimeStepChoice.to_json`).
+
     With several processes (:func:`jaxchain.hosts.initialize`) every process calls this with the same
     arguments; each computes its share of the chunks, and every one returns the whole result.
 
@@ -301,8 +308,13 @@ def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bo
                     f.unlink(missing_ok=True)
         if not state.resumed:
             # one step for all variants, so a variant's result does not depend on its chunk
-            state.update_many({"variants": n, "chunk_variants": size, "chunks": chunks,
-                               "dt_s": choose_time_step(model, plan.params)[0]})
+            try:
+                choice = choose_step(model, plan.params, run["time_step"], duration_s=float(run["duration_s"]),
+                                     float64=run["float64"])
+            except (InputError, UnstableTimeStepError) as exc:
+                raise DatasetError(cfg.path, "[run] time_step", str(exc).removeprefix("time_step: ")) from None
+            state.update_many({"variants": n, "chunk_variants": size, "chunks": chunks, "dt_s": choice.dt_s,
+                               "time_step": choice.to_json()})
         (out / "chunks").mkdir(parents=True, exist_ok=True)
     hosts.barrier("sweep: manifest written")
     if not hosts.is_main():
@@ -321,6 +333,7 @@ def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bo
         write_parquet_atomic(metrics, parquet)
     hosts.barrier("sweep: every chunk written")
     metrics = pd.concat([pd.read_parquet(_chunk_files(out, i)[0]) for i in range(chunks)], ignore_index=True)
+    metrics.attrs["time_step"] = state["time_step"]
     if hosts.is_main():
         write_parquet_atomic(metrics, out / "metrics.parquet")
         spectra = [np.load(_chunk_files(out, i)[1]) for i in range(chunks)]
@@ -352,5 +365,6 @@ def _cli(args) -> int:
     several = hosts.initialize(args.coordinator, args.num_processes, args.process_id)
     metrics = run_sweep(args.config, args.out, restart=args.restart, progress=not several or hosts.is_main())
     if hosts.is_main():
+        print(f"time step: {metrics.attrs['time_step']['reason']}")
         print(f"{len(metrics)} variants in {args.out / 'metrics.parquet'}; spectra in {args.out / 'spectra.npz'}")
     return 0

@@ -489,9 +489,10 @@ def cli_problems(opts: dict[str, str]) -> set[str]:
         bad.add("--duration")
     if _as_int(opts.get("--segment-links", "1")) not in DIVISORS_540:
         bad.add("--segment-links")
-    dt = _as_float(opts["--dt"]) if "--dt" in opts else 1e-5
+    step = opts.get("--time-step", "converged")
+    dt = 1e-5 if step in ("converged", "stable") else _as_float(step)
     if dt is None or not 1 / (4096 * FS_HZ) <= dt <= 5e-5:  # 5e-5 s: below every stability limit here
-        bad.add("--dt")
+        bad.add("--time-step")
     return bad
 
 
@@ -508,7 +509,8 @@ CLI_VALUES = {
     "--teeth": (st.integers(6, 40).map(str), st.sampled_from(["2", "-3", "0", "5", "12.5", "x"])),
     "--duration": (st.floats(0.004, 0.05).map(repr), st.sampled_from(["0", "-1", "0.001", "1e9", "nan", "x"])),
     "--segment-links": (st.sampled_from(["54", "90"]), st.sampled_from(["7", "0", "-3", "540", "91", "2.5"])),
-    "--dt": (st.just("1e-5"), st.sampled_from(["1", "1e-12", "-1e-5", "0", "nan", "x"])),
+    "--time-step": (st.sampled_from(["1e-5", "stable", "converged"]),
+                    st.sampled_from(["1", "1e-12", "-1e-5", "0", "nan", "x", "Stable"])),
 }
 """(valid, refused) values of each option: small models and short runs, wrong values and junk text."""
 CLI_MOSTLY = ("--speed", "--load")
