@@ -23,9 +23,9 @@ def _add_simulate(sub) -> None:
     p.add_argument("--segment-links", type=int, default=1, help="links per segment of the reduced model (1: full)")
     p.add_argument("--params", type=Path, default=None, help="params.toml (DATA.md); default: built-in")
     p.add_argument("--time-step", default="converged", metavar="converged|stable|SECONDS",
-                   help="converged (default: halve the stability step until the RMS and band levels move < 5 %% "
-                        "on halving, on a probe of up to 10 s), stable (the stability step) or a step in s "
-                        "(refused beyond the stability limit)")
+                   help="converged (default: halve the stability step until halving moves the RMS and band "
+                        "levels by < 5 %% beyond their noise, on a probe of up to 10 s), stable (the stability "
+                        "step) or a step in s (refused beyond the stability limit)")
     p.add_argument("--float64", action="store_true", help="simulate in double precision")
     p.add_argument("--out", type=Path, default=None, help="CSV: time_s, accel_m_s2, speed_m_s, drive_force_N")
     p.add_argument("--plot", type=Path, default=None, help="PNG: acceleration, speed and spectrum")
