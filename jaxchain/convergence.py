@@ -114,7 +114,8 @@ def significant_change(a, se_a, b, se_b) -> float:
 
 def converged_time_step(model: ChainModel, p: ModelParams, *, duration_s: float, run_in_s: float,
                         tolerance: float = TOLERANCE, max_halvings: int = 3, effects: frozenset[str] = frozenset(),
-                        float64: bool = False, start_dt_s: float | None = None) -> StepConvergence:
+                        float64: bool = False, start_dt_s: float | None = None,
+                        progress: bool | None = False) -> StepConvergence:
     """The largest step, from the stability step down by halving, whose halving moves no statistic by ≥ tolerance.
 
     Each rung simulates ``duration_s`` of every variant of ``p`` (leaves (B,)) from rest and compares
@@ -123,6 +124,7 @@ def converged_time_step(model: ChainModel, p: ModelParams, *, duration_s: float,
     step), not the step's; only larger ones count against the tolerance.  If no halving within
     ``max_halvings`` converges, the finest step is returned with ``converged`` false.  ``start_dt_s``:
     the step to halve from instead of ``p``'s stability step (a fit's, stable over its whole range).
+    ``progress``: the runs' progress bars (:func:`jaxchain.simulate.run_model`'s; None: for long runs).
     """
     fs = model.rig.sample_rate_hz
     dt0 = choose_time_step(model, p, start_dt_s)[0]
@@ -131,8 +133,7 @@ def converged_time_step(model: ChainModel, p: ModelParams, *, duration_s: float,
     for i in range(max_halvings + 1):
         dt = dt0 / 2**i
         rec = run_model(model, p, duration_s, dt_s=None if i == 0 and start_dt_s is None else dt, float64=float64,
-                        progress=False,
-                        effects=effects).record
+                        progress=progress, effects=effects).record
         s, e = record_statistics(rec.accel_m_s2.to_numpy().reshape(-1, samples).T, fs, run_in_s)
         steps.append(dt)
         stats.append(s)
@@ -252,13 +253,15 @@ def _key(model: ChainModel, p: ModelParams, *rest) -> tuple:
 
 
 def choose_step(model: ChainModel, p: ModelParams, time_step: str | float, *, duration_s: float,
-                effects: frozenset[str] = frozenset(), float64: bool = False) -> TimeStepChoice:
+                effects: frozenset[str] = frozenset(), float64: bool = False,
+                progress: bool | None = False) -> TimeStepChoice:
     """The step of a run of ``duration_s`` by the rule ``time_step`` ('converged', 'stable' or seconds).
 
     'converged': :func:`converged_time_step` on a probe of min(duration, :data:`PROBE_S`) after
     :data:`PROBE_RUN_IN` of it, of :func:`probe_variants` of the batch, halving the whole batch's
     stability step (so every variant is stable at the result); cached per configuration.  A run shorter
     than :data:`MIN_PROBE_S`, or a probe that diverges, keeps the stability step, and the reason says so.
+    ``progress``: the probe runs' progress bars (None: for long runs).
 
     Raises:
         InputError: ``time_step`` is none of these (named 'time_step').
@@ -284,7 +287,7 @@ def choose_step(model: ChainModel, p: ModelParams, time_step: str | float, *, du
         try:
             found: StepConvergence | SimulationDiverged = converged_time_step(
                 model, sub, duration_s=probe_s, run_in_s=PROBE_RUN_IN * probe_s, max_halvings=MAX_HALVINGS,
-                effects=frozenset(effects), float64=float64, start_dt_s=stable)
+                effects=frozenset(effects), float64=float64, start_dt_s=stable, progress=progress)
         except SimulationDiverged as exc:
             found = exc
         if len(_PROBES) >= _MAX_PROBES:

@@ -233,7 +233,8 @@ def ensemble(variants: pd.DataFrame, rig: Rig | str | None = None, params: Param
 
     model = cached_model(rig_obj, segment_links)
     choice = choose_step(model, p, time_step, duration_s=checks.duration("duration_s", duration_s,
-                                                                        rig_obj.sample_rate_hz), float64=float64)
+                                                                        rig_obj.sample_rate_hz), float64=float64,
+                         progress=progress)
     res = run_ensemble(model, p, duration_s, run_in_s=run_in_s, float64=float64, chunk=chunk, progress=progress,
                        dt_s=choice.dt_s)
     metrics = pd.concat([variants, res.metrics], axis=1)

@@ -285,7 +285,7 @@ def simulate(rig: Rig | str | None = None, params: ParameterSet | str | None = N
     from .convergence import choose_step  # it probes with run_model
 
     duration_s = checks.duration("duration_s", duration_s, rig_obj.sample_rate_hz)
-    choice = choose_step(model, p, time_step, duration_s=duration_s, float64=float64)
+    choice = choose_step(model, p, time_step, duration_s=duration_s, float64=float64, progress=progress)
     res = run_model(model, p, duration_s, dt_s=choice.dt_s, float64=float64, field_every=field_every,
                     progress=progress)
     return dataclasses.replace(res, time_step=choice)

@@ -310,7 +310,7 @@ def run_sweep(config: str | Path | SweepConfig, out: str | Path, *, progress: bo
             # one step for all variants, so a variant's result does not depend on its chunk
             try:
                 choice = choose_step(model, plan.params, run["time_step"], duration_s=float(run["duration_s"]),
-                                     float64=run["float64"])
+                                     float64=run["float64"], progress=progress)
             except (InputError, UnstableTimeStepError) as exc:
                 raise DatasetError(cfg.path, "[run] time_step", str(exc).removeprefix("time_step: ")) from None
             state.update_many({"variants": n, "chunk_variants": size, "chunks": chunks, "dt_s": choice.dt_s,
