@@ -14,9 +14,9 @@ name               term                                                   parame
 ``stiffening``     k1 grows with deformation: k1 + p6·Δq⁺                 ``stiffening_p6_N_per_m2``
 ``drive_ripple``   sprocket speed ripple locked to a gear ratio:          ``ripple_amplitude``, ``ripple_ratio``
                    v_drive·(1 + a·sin(2π·ratio·f_rot·t)), f_rot = f_z/z
-``pitch_pattern``  pitch deviations repeating every c links (mold          ``pitch_deviation_m``, ``pitch_cavities``
-                   cavities): the engaged link's pitch error
-                   δ·cos(2π·k/c) shifts the drive's tooth position
+``pitch_pattern``  element rest lengths repeating every c links (mold     ``pitch_deviation_m``, ``pitch_phase_rad``,
+                   cavities), pitch p + P(k), P(k) = Σ_h a_h·cos(2πhk/c  ``pitch_deviation2_m``, ``pitch_phase2_rad``,
+                   + φ_h): the sprocket pulls one actual link per tooth   ``pitch_cavities``
 ``meshing_impact`` an impulse at each tooth engagement, growing with       ``impact_N_s_per_m_s``
                    speed: J = a·v per engagement
 ``stribeck``       friction rises at low speed: μ + dμ·exp(−(v/v_s)²)     ``stribeck_dmu``, ``stribeck_v_s_m_s``
@@ -43,9 +43,10 @@ import math
 from collections.abc import Callable
 
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.special import i0e
 
-from .drive import reference_speed, reference_travel
+from .drive import polygon_motion, reference_speed, reference_travel
 from .material import maxwell_arm_step, stiffening_k1
 from .params import EffectParams
 
@@ -146,14 +147,66 @@ def fixed_ripple_motion(e: EffectParams, t, speed_m_s, pitch_m, teeth):
     return _ripple(w * t, w, e.fixed_ripple_amplitude * speed_m_s / w)
 
 
-def pitch_motion(e: EffectParams, t, speed_m_s, pitch_m, teeth):
-    """``pitch_pattern``: the engaged link's pitch error δ·cos(2πk/c) accumulates to
-    δ·(c/2π)·sin(2π·X_ref/(c·p)) (smoothed over the engagement); (offset m, rate m/s)."""
-    travel, v_ref = reference_travel(t, speed_m_s), reference_speed(t, speed_m_s)
+def _pattern_terms(e: EffectParams, m):
+    """The pattern's pitch error P(m) (m) of engagement m (mod c) and its sum C(m) = Σ_{j<m} P(j) (m).
+
+    P(j) = Σ_h a_h·cos(2πhj/c + φ_h) over the harmonics h = 1, 2 of :func:`pitch_pattern_fields`; a
+    harmonic with h ≡ 0 mod c is the pattern's mean and is dropped (the loop closes). Closed form of the
+    sum: Σ_{j<m} cos(2πhj/c + φ) = sin(πhm/c)/sin(πh/c)·cos(πh(m − 1)/c + φ).
+    """
     c = e.pitch_cavities
-    psi = 2.0 * jnp.pi * travel / (c * pitch_m)
-    return (e.pitch_deviation_m * c / (2.0 * jnp.pi) * jnp.sin(psi),
-            e.pitch_deviation_m * jnp.cos(psi) * v_ref / pitch_m)
+    value = total = jnp.zeros_like(m)
+    for h, a, phase in ((1, e.pitch_deviation_m, e.pitch_phase_rad), (2, e.pitch_deviation2_m, e.pitch_phase2_rad)):
+        g = jnp.sin(jnp.pi * h / c)
+        alive = jnp.abs(g) > 1e-6
+        value = value + jnp.where(alive, a * jnp.cos(2.0 * jnp.pi * h * m / c + phase), 0.0)
+        total = total + jnp.where(alive, a * jnp.sin(jnp.pi * h * m / c) / jnp.where(alive, g, 1.0)
+                                  * jnp.cos(jnp.pi * h * (m - 1.0) / c + phase), 0.0)
+    return value, total
+
+
+def pitch_motion(e: EffectParams, t, speed_m_s, pitch_m, teeth):
+    """``pitch_pattern``: the sprocket pulls one actual link per tooth; (offset m, rate m/s).
+
+    During tooth n (ν = X_ref/p teeth passed, n = ⌊ν⌋, m = n mod c) the chain travels the actual pitch
+    p + P(m) of the element engaged, so the polygon's within-tooth travel w = p·f + δ(f)
+    (:func:`jaxchain.drive.polygon_motion`) is stretched by (1 + P(m)/p) and the tooth position gains
+    C(m) + P(m)·w/p, speed P(m)/p·v_c (:func:`_pattern_terms`). Elements keep their deformation law
+    unchanged when displacements count from the actual rest positions (docs/close-loop.md).
+    """
+    nu = reference_travel(t, speed_m_s) / pitch_m
+    n = jnp.floor(nu)
+    c = e.pitch_cavities
+    m = n - c * jnp.floor(n / c)
+    value, total = _pattern_terms(e, m)
+    polygon, v_c = polygon_motion(t, speed_m_s, pitch_m, teeth)
+    within = pitch_m * (nu - n) + polygon
+    return total + value * within / pitch_m, value * v_c / pitch_m
+
+
+def pitch_pattern_fields(eps, pitch_m: float) -> dict[str, float]:
+    """The ``pitch_pattern`` fields of a pattern of relative pitch deviations ``eps`` (c values, engagement
+    order: the element the sprocket pulls in during tooth n after t = 0 is eps[n mod c]).
+
+    The mean is removed (the loop closes); its discrete Fourier harmonics 1 and 2 give a_h = (2/c)·p·|E_h|
+    (for h = c/2 half that) and φ_h = arg E_h, E_h = Σ_j eps_j·e^{−2πihj/c}. Exact for c ≤ 5; raises for
+    a longer pattern with higher harmonics.
+    """
+    eps = np.asarray(eps, float)
+    c = eps.size
+    if not 2 <= c <= 8:
+        raise ValueError(f"pitch pattern of {c} values: pitch_cavities must be 2…8")
+    eps = eps - eps.mean()
+    spectrum = np.fft.fft(eps)
+    out = {"pitch_cavities": float(c)}
+    for h, amp, phase in ((1, "pitch_deviation_m", "pitch_phase_rad"), (2, "pitch_deviation2_m", "pitch_phase2_rad")):
+        e_h = spectrum[h % c] if 2 * h <= c else 0.0
+        weight = 1.0 / c if 2 * h == c else 2.0 / c
+        out[amp], out[phase] = float(weight * pitch_m * abs(e_h)), float(np.angle(e_h))
+    left = [h for h in range(3, c // 2 + 1) if abs(spectrum[h]) > 1e-9 * np.sum(np.abs(eps))]
+    if left:
+        raise ValueError(f"pitch pattern {list(eps)} has harmonics {left} beyond the two the term carries")
+    return out
 
 
 def impact_force(e: EffectParams, t, speed_m_s, pitch_m):
@@ -296,10 +349,13 @@ for _effect in (
                      "(a gear stage turning at that ratio), seen at several speeds",
            fitted=("ripple_amplitude",), held=("ripple_ratio",), starts=((0.001,), (0.003,), (0.01,), (0.03,))),
     Effect("pitch_pattern", "drive", (Parameter("pitch_deviation_m", "m", 1.0e-4),
+                                      Parameter("pitch_phase_rad", "rad", 1.0),
+                                      Parameter("pitch_deviation2_m", "m", 1.0e-4),
+                                      Parameter("pitch_phase2_rad", "rad", 1.0),
                                       Parameter("pitch_cavities", "1", 1.0, 2.0, 8.0)),
            chain_term=pitch_motion,
            signature="a line locked to the meshing frequency at a fraction k/c (c = 2…8 links per mold pattern), "
-                     "seen at several speeds",
+                     "seen at several speeds",  # the phases and the second harmonic: held at 0 (PSDs hardly see them)
            fitted=("pitch_deviation_m",), held=("pitch_cavities",),
            starts=((1e-5,), (3e-5,), (1e-4,), (3e-4,))),
     Effect("meshing_impact", "force", (Parameter("impact_N_s_per_m_s", "N·s/(m/s)", 1.0),),

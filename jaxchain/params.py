@@ -99,6 +99,9 @@ class EffectParams:
     ripple_amplitude: Any = 0.0
     ripple_ratio: Any = 1.0
     pitch_deviation_m: Any = 0.0
+    pitch_phase_rad: Any = 0.0
+    pitch_deviation2_m: Any = 0.0
+    pitch_phase2_rad: Any = 0.0
     pitch_cavities: Any = 4.0
     impact_N_s_per_m_s: Any = 0.0
     stribeck_dmu: Any = 0.0
