@@ -41,7 +41,20 @@ HIDDEN_TO_FIELD = {
     ("maxwell2", "d3_Ns_per_mm"): ("maxwell2_d_Ns_per_m", 1e3),
     ("drive_ripple", "ratio"): ("ripple_ratio", 1.0),
     ("drive_ripple", "a"): ("ripple_amplitude", 1.0),
+    ("pitch_pattern", "c"): ("pitch_cavities", 1.0),
 }
+
+
+def hidden_field_values(eff: dict, pitch_m: float) -> list[tuple[str, float]]:
+    """(field, truth in SI) of a hidden.toml effect: its scalars by HIDDEN_TO_FIELD; a pitch pattern's eps
+    (link order) as the first harmonic it makes (the sprocket meets the links in falling index order)."""
+    out = [(HIDDEN_TO_FIELD[eff["kind"], k][0], v * HIDDEN_TO_FIELD[eff["kind"], k][1])
+           for k, v in eff.items() if (eff["kind"], k) in HIDDEN_TO_FIELD]
+    if eff["kind"] == "pitch_pattern":
+        from jaxchain.effects import pitch_pattern_fields
+
+        out.append(("pitch_deviation_m", pitch_pattern_fields(eff["eps"][::-1], pitch_m)["pitch_deviation_m"]))
+    return out
 
 
 def _run(argv: list[str], log) -> float:
@@ -113,12 +126,10 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                     for k in ("mu0", "G_s_per_m", "H_m_per_N"):
                         rows.append(_row(ds, "close-loop", f"{rail}.{k}", truth["friction"][rail][k], f[k], None, sec))
                 params = fitted.get("effect_params", {})
+                pitch_m = tomllib.loads((ds_dir / "dataset.toml").read_text())["chain"]["pitch_m"]
                 for eff in hidden.get("effect", []):
-                    for key, value in eff.items():
-                        field = HIDDEN_TO_FIELD.get((eff["kind"], key))
-                        if field is not None:
-                            rows.append(_row(ds, "close-loop", field[0], value * field[1], params.get(field[0]), None,
-                                             sec))
+                    for field, value in hidden_field_values(eff, pitch_m):
+                        rows.append(_row(ds, "close-loop", field, value, params.get(field), None, sec))
                 found = [e["name"] for e in rep.get("effects", [])]
                 kinds = [e["kind"] for e in hidden.get("effect", [])]
                 rows.append({"dataset": ds, "command": "close-loop", "parameter": "effects added",
