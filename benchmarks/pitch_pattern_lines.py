@@ -1,6 +1,6 @@
 """The pitch pattern's lines in rig-twofold's records against the full model at the truth (not CI).
 
-Simulates the steady rail's runs with the full model (K = 1) at truth.toml plus hidden.toml's
+Simulates the steady rail's runs with the full model (K = 1; ``--segment-links``) at truth.toml plus hidden.toml's
 fixed 43 Hz ripple, three ways in one process: without a pitch term, with the smooth sinusoid the
 catalog had before (one harmonic, δ·(c/2π)·sin(2πX/(cp)) at the pattern's first-harmonic amplitude),
 and with ``pitch_pattern`` at hidden.toml's eps. For every line k·f_z/c (k not a multiple of c) in the
@@ -45,6 +45,7 @@ def main(argv=None) -> None:
     ap.add_argument("--data", type=Path, required=True, help="the rig-twofold folder (with truth and hidden.toml)")
     ap.add_argument("--rail", default="A")
     ap.add_argument("--speeds", type=float, nargs="*", default=[0.15, 0.22, 0.30])
+    ap.add_argument("--segment-links", type=int, default=1, help="K of the model (1: the full chain)")
     args = ap.parse_args(argv)
     ds = load_dataset(args.data)
     hidden = {e["kind"]: e for e in tomllib.loads((args.data / "hidden.toml").read_text())["effect"]}
@@ -53,7 +54,7 @@ def main(argv=None) -> None:
     rail = prepare_rail(ds, args.rail, 20.0, (0.5, 100.0))
     keep = np.array([r.speed_m_s in args.speeds for r in rail.runs])
     rail = rail.subset(keep)
-    model = cached_model(ds.rig, 1)
+    model = cached_model(ds.rig, args.segment_links)
     p = ds.rig.pitch_m
     c = int(pattern["c"])
     # the sprocket meets the links in falling index order; which one first only shifts the phase
