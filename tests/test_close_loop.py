@@ -45,7 +45,9 @@ def _draw(lo, hi, log=False):
 # starts: ripple 0.001/0.003/0.01/0.03, pitch 1e-5…3e-4, impact 0.3…30; the stribeck grid: dμ in steps
 # of 0.033 from 0, v_s in steps of 0.015 from 0.005
 RIPPLE = EffectParams(ripple_amplitude=_draw(0.0045, 0.0075, log=True), ripple_ratio=_draw(15.3, 19.6))
-PITCH = EffectParams(pitch_deviation_m=_draw(4.0e-4, 7.0e-4, log=True), pitch_cavities=float(_rng.integers(3, 6)))
+# pitch: a₁ 0.4–0.7 % of the pitch (a staircase: lines at every k·f_z/c; rig-twofold's is 0.12 %), ≥ 25 % from
+# the starts' grid (1e-4, 3e-4)
+PITCH = EffectParams(pitch_deviation_m=_draw(1.4e-4, 2.2e-4, log=True), pitch_cavities=float(_rng.integers(3, 6)))
 CASES = {
     "drive_ripple": ({"drive_ripple"}, RIPPLE, FAST),
     "pitch_pattern": ({"pitch_pattern"}, PITCH, FAST),
@@ -61,7 +63,7 @@ REL = {"ripple_amplitude": 0.35, "ripple_ratio": 0.02, "pitch_deviation_m": 0.25
 """Recovery tolerances. The amplitudes carry the reduction's bias: K = 10 fits a ripple of 0.00399 to K = 5
 data made with 0.00536 (−26 %) at its Levenberg–Marquardt optimum (the steps after it are refused), and
 an impact of 11.9 to data made with 17.1 (−30 %): the analysis model's compromise, not the fit's; the
-fidelity ladder (issue 13) is to remove it. The pitch deviation came out +9 %."""
+fidelity ladder (issue 13) is to remove it."""
 
 _MADE: dict = {}
 
