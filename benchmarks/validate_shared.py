@@ -81,7 +81,7 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                                  ["fit-friction", str(ds_dir), "--out", str(o / "friction"),
                                   "--hysteresis-fit", str(hyst)]),
                 "close-loop": (o / "close_loop" / "report.json",
-                               ["close-loop", str(ds_dir), "--out", str(o / "close_loop")]),
+                               ["close-loop", str(ds_dir), "--out", str(o / "close_loop"), "--truth", str(ds_dir)]),
             }
             for command in COMMANDS:
                 result, args = steps[command]

@@ -31,6 +31,12 @@ def register(sub) -> None:
     p.add_argument("--faithful-segment-links", type=int, default=d.faithful_segment_links,
                    help="links per segment of the faithful model each residual line is checked against "
                         "(1: the full chain; no check unless finer than --segment-links)")
+    p.add_argument("--no-faithful-fit", action="store_true",
+                   help="report the reduced model's fit (skip the final refit of friction and effects on the "
+                        "faithful model)")
+    p.add_argument("--truth", type=Path, default=None,
+                   help="truth.toml of the dataset (hidden.toml beside it is read too), or their folder: the "
+                        "report then gives each run's error of the truth itself")
     p.add_argument("--restart", action="store_true",
                    help="discard the saved states in OUT and start over (a state of other inputs or settings "
                         "is refused otherwise)")
@@ -48,14 +54,19 @@ def _run(args: argparse.Namespace) -> int:
 
     from .close_loop import CloseLoopConfig, close_loop
     from .close_loop_report import write_report
+    from .close_loop_result import load_truth
 
     ds = load_dataset(args.dataset)  # validate everything before anything is written
     pset = load_params(args.params)
+    truth = None if args.truth is None else load_truth(args.truth, {r.rail for r in ds.runs})
+    for note in () if truth is None else truth.left_out:
+        print(f"truth: left out of the truth's own error (no model term): {note}")
     cfg = dataclasses.replace(CloseLoopConfig(), segment_links=args.segment_links, run_in_s=args.run_in,
                               fit_friction=not args.friction_from_csv, friction_iterations=args.friction_iterations,
                               effect_iterations=args.effect_iterations, max_effects=args.max_effects,
                               line_strength_db=args.line_strength,
-                              faithful_segment_links=args.faithful_segment_links)
+                              faithful_segment_links=args.faithful_segment_links,
+                              faithful_fit=not args.no_faithful_fit)
     args.out.mkdir(parents=True, exist_ok=True)
     state = args.out / ".close_loop_state.json"
     if state.exists() and not args.restart:
@@ -63,7 +74,7 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         report = close_loop(ds, cached_model(ds.rig, cfg.segment_links), pset, cfg, state_dir=args.out,
-                            restart=args.restart, log=lambda m: print(m, flush=True))
+                            restart=args.restart, log=lambda m: print(m, flush=True), truth=truth)
     except StaleStateError as exc:
         print(f"jaxchain close-loop: error: {exc}", file=sys.stderr)
         return 2

@@ -62,6 +62,7 @@ from .close_loop_candidates import (
     candidate_json,
     candidates_from_residual,
 )
+from .close_loop_faithful import FaithfulFit, faithful_refit, fitted_effect_names
 from .close_loop_judge import judge_candidate
 from .close_loop_residuals import band_misfit, estimation_floor_db, faithful_verdict, line_groups, negative_lines
 from .close_loop_result import CloseLoopReport, KnownTruth
@@ -98,13 +99,21 @@ class CloseLoopConfig:
     faithful_segment_links: int = 1
     """Links per segment of the faithful model that confirms each residual line (1: the full chain);
     no check when it is not finer than the analysis model."""
+    faithful_fit: bool = True
+    """After selection, refit every rail's friction with the accepted effects' parameters on the faithful
+    model (:mod:`fitting.close_loop_faithful`): the reported ``fitted`` are its values."""
+    faithful_iterations: int = 3
+    """Broyden iterations of the faithful fit after its one forward-mode Jacobian."""
 
 
-def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, stick_slip: bool = False):
+def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, stick_slip: bool = False,
+                    psd: np.ndarray | None = None, dt_s: float | None = None):
     """Simulated PSD (B, F) and error per run (B,) of the current parameters: the weighted RMS dB error,
-    or for a stick–slip rail (chaotic records) the RMS dB error of the band levels."""
-    sim = RailSimulator(model, data, spec, np.zeros((1, 0)))
-    psd = np.asarray(sim.psd(jnp.zeros((1, 0), jnp.float32)))[0]
+    or for a stick–slip rail (chaotic records) the RMS dB error of the band levels. ``psd``: one
+    simulated already (only the errors are computed); ``dt_s``: the step (default: the stable one)."""
+    sim = RailSimulator(model, data, spec, np.zeros((1, 0)), dt_s=dt_s)
+    if psd is None:
+        psd = np.asarray(sim.psd(jnp.zeros((1, 0), jnp.float32)))[0]
     if stick_slip:
         r = sim.statistics_db(psd) - sim.statistics_db(data.psd)
         return psd, np.sqrt(np.mean(r**2, axis=1))
@@ -125,14 +134,25 @@ class _Faithful:
         self.cache: dict[str, dict[str, np.ndarray]] = {}
         self.margins: dict[int, dict[str, float]] = {}
 
-    def filter(self, data: RailRuns, current: RunModel, groups: list[LineGroup]) -> tuple[list, list]:
+    @staticmethod
+    def _tag(rail: str, current: RunModel) -> str:
+        return json.dumps((rail, sorted(current.effects), field_floats(current.effect_params), current.friction[rail]))
+
+    def know(self, data: RailRuns, current: RunModel, psd: np.ndarray) -> None:
+        """Take the faithful model's PSD (B, F) of the rail's runs at ``current`` as simulated elsewhere."""
+        self.cache.setdefault(self._tag(data.rail, current), {}).update(
+            {r.run_id: p for r, p in zip(data.runs, psd)})
+
+    def filter(self, data: RailRuns, current: RunModel, groups: list[LineGroup],
+               sign: float = 1.0) -> tuple[list, list]:
         """(groups that survive, records of those that do not), and ``self.margins``: the level above the
-        faithful model per run of each group checked (by id); all survive without a faithful model."""
+        faithful model per run of each group checked (by id); all survive without a faithful model.
+        ``sign`` −1: negative lines (model above the data), which survive where the faithful model
+        too stands above the data (:func:`fitting.close_loop_residuals.faithful_verdict`)."""
         if self.model is None or not groups:
             return groups, []
         t0 = time.perf_counter()
-        tag = (data.rail, sorted(current.effects), field_floats(current.effect_params), current.friction[data.rail])
-        known = self.cache.setdefault(json.dumps(tag), {})
+        known = self.cache.setdefault(self._tag(data.rail, current), {})
         want = {rid for g in groups for rid in g.run_ids} - set(known)
         if want:
             sub = data.subset(np.array([r.run_id in want for r in data.runs]))
@@ -140,7 +160,7 @@ class _Faithful:
             known.update({r.run_id: p for r, p in zip(sub.runs, psd)})
         kept, dropped = [], []
         for g in groups:
-            verdict = faithful_verdict(g, data, known)
+            verdict = faithful_verdict(g, data, known, sign=sign)
             self.margins[id(g)] = verdict["above_faithful_db"]
             if verdict["survives"]:
                 kept.append(g)
@@ -327,11 +347,38 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     timings["effects_s"] = timings.get("effects_s", 0.0) + time.perf_counter() - t0
     state["timings"] = timings
 
-    # 5. final errors and every residual the final model leaves
+    # 5. the reported parameters at the faithful model (selection stayed on the reduced one)
     _record_decisions(report, decisions)
-    _record_errors(report.final, evals, steady)
-    report.per_run_after_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, evals[r][1])}
-    report.residual_after = {r: evals[r][0] for r in rails}
+    reduced_errors: dict = {}
+    _record_errors(reduced_errors, evals, steady)
+    report.final |= reduced_errors | {"reduced_model_" + k: v for k, v in reduced_errors.items()}
+    reduced, final = evals, evals
+    truth_model: tuple[ChainModel, dict[str, float]] = (model, {})  # the truth's own error: at the reporting model
+    if cfg.faithful_fit and faithful.model is not None:
+        t0 = time.perf_counter()
+        saved = state.get("faithful")
+        if saved is None:
+            saved = faithful_refit(model, faithful.model, data, steady, current, fitted_effect_names(decisions),
+                                   iterations=cfg.faithful_iterations, fit_speed_from_m_s=cfg.fit_speed_from_m_s,
+                                   state_dir=state_dir, fingerprint=options, restart=restart, progress=progress,
+                                   log=log).to_json()
+            state["faithful"] = saved
+            timings["faithful_fit_s"] = time.perf_counter() - t0
+            state["timings"] = timings
+        refit = FaithfulFit.from_json(saved, current)
+        current = refit.model
+        final = {r: _psd_and_errors(model, data[r], current.spec(r), r not in steady, psd=refit.psd[r]) for r in rails}
+        for r in rails:  # the lines below are judged against these spectra
+            faithful.know(data[r], current, refit.psd[r])
+        evals = evaluate(current)  # the reduced model at the faithful values: its lines, checked below
+        report.faithful_fit = refit.info
+        _record_faithful_effects(report, refit.info)
+        _record_errors(report.final, final, steady)
+        truth_model = (faithful.model, {r: refit.info[r]["dt_s"] for r in rails})
+
+    # 6. every residual the final model leaves
+    report.per_run_after_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, final[r][1])}
+    report.residual_after = {r: final[r][0] for r in rails}
     rank = lambda g: -g.strength_db * len(g.lines)  # noqa: E731
     for rail in steady:
         kept, dropped = faithful.filter(data[rail], current, _lines(dataset.rig, data[rail], evals[rail][0], cfg.band,
@@ -340,16 +387,27 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         for g in sorted(kept, key=rank):  # with the level above the faithful model, where it was checked
             j = g.to_json() | ({"above_faithful_db": faithful.margins[id(g)]} if id(g) in faithful.margins else {})
             (report.weak_lines if g.kind == "single" else report.unexplained).append(j)
-        report.negative_lines += [g.to_json() for g in sorted(negative_lines(
-            dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db), key=rank)]
+        # a line the reduced model has and the faithful one lacks is the reduction's error, not misfit
+        kept, dropped = faithful.filter(data[rail], current, negative_lines(
+            dataset.rig, data[rail], evals[rail][0], cfg.band, cfg.line_strength_db), sign=-1.0)
+        coarse |= {f"-{d['frequency_hz']:.2f}": d | {"negative": True} for d in dropped}
+        report.negative_lines += [g.to_json() | ({"faithful_above_data_db": faithful.margins[id(g)]}
+                                                 if id(g) in faithful.margins else {}) for g in sorted(kept, key=rank)]
     report.coarse_model_lines = list(coarse.values())
-    report.band_misfit = _band_table(data, base_eval, evals, steady)
-    report.per_run = _per_run_table(dataset, data, base_eval, evals, steady, truth, model)
+    report.band_misfit = _band_table(data, base_eval, final, steady)
+    report.per_run = _per_run_table(dataset, data, base_eval, final, steady, truth, *truth_model)
+    for row in report.per_run:  # the reduced model at its own fit, beside the reported one
+        i = [r.run_id for r in data[row["rail"]].runs].index(row["run"])
+        row["reduced_after_db"] = float(reduced[row["rail"]][1][i])
     timings["faithful_check_s"] = timings.get("faithful_check_s", 0.0) + faithful.seconds
     report.fitted["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
     report.fitted["effects"] = sorted(current.effects)
     report.fitted["effect_params"] = {k: float(getattr(current.effect_params, k))
                                          for k in _effect_fields(current.effects)}
+    if report.faithful_fit:
+        report.fitted["friction_pm_2sigma"] = {r: {k: i["pm_2sigma"][k] for k in FRICTION_NAMES}
+                                               for r, i in report.faithful_fit.items()}
+        report.fitted["reporting_model"] = {r: i["model"] for r, i in report.faithful_fit.items()}
     report.data = data
     report.timings_s = timings
     return report
@@ -382,16 +440,17 @@ def _band_table(data: dict[str, RailRuns], before: dict, after: dict, steady: li
 
 
 def _per_run_table(dataset: Dataset, data: dict[str, RailRuns], before: dict, after: dict, steady: list[str],
-                   truth: KnownTruth | None, model: ChainModel) -> list[dict]:
+                   truth: KnownTruth | None, model: ChainModel, dt_s: dict[str, float]) -> list[dict]:
     """Per run: the error's kind (bins, or band levels for stick–slip), before and after, the estimation
-    floor (what a perfect model would make) and, where the truth is known, the truth's own error."""
+    floor (what a perfect model would make) and, where the truth is known, the truth's own error (at
+    the reporting ``model``, each rail at its step ``dt_s``, default the stable one)."""
     out = []
     for rail, d in data.items():
         floor = estimation_floor_db(d, dataset.rig.sample_rate_hz) if rail in steady else None
         own = None
         if truth is not None:
             spec = ModelSpec(truth.material, truth.drive, truth.friction[rail], truth.effects, truth.effect_params, ())
-            own = _psd_and_errors(model, d, spec, rail not in steady)[1]
+            own = _psd_and_errors(model, d, spec, rail not in steady, dt_s=dt_s.get(rail))[1]
         for i, run in enumerate(d.runs):
             out.append({"run": run.run_id, "rail": rail, "error": "bins" if rail in steady else "band levels",
                         "before_db": float(before[rail][1][i]), "after_db": float(after[rail][1][i]),
@@ -403,6 +462,19 @@ def _extended(m: RunModel, decision: dict) -> RunModel:
     """The run model with a decided effect switched on at its fitted parameters."""
     return dataclasses.replace(m, effects=m.effects | {decision["name"]},
                                effect_params=dataclasses.replace(m.effect_params, **decision["params_SI"]))
+
+
+def _record_faithful_effects(report: CloseLoopReport, info: dict) -> None:
+    """The added effects' parameters and ±2σ from the faithful fit (:mod:`fitting.close_loop_faithful`), the
+    reduced model's values beside them."""
+    for e in report.effects:
+        for rail in info.values():
+            fields = [f for f in e["params"] if f in rail["faithful"]]
+            if fields:
+                e["reduced_model_params"] = {f: e["params"][f] for f in fields}
+                e["params"] = e["params"] | {f: rail["faithful"][f] for f in fields}
+                e["pm_2sigma"] = e.get("pm_2sigma", {}) | {f: rail["pm_2sigma"][f] for f in fields}
+                e["fitted_at"] = f"faithful model {rail['model']}, jointly with rail {rail['rail']}'s friction"
 
 
 def _record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:

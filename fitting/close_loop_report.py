@@ -73,7 +73,12 @@ def report_markdown(report: CloseLoopReport, figure: str | None, material_figure
     if b.get("stick_slip_error_db") is not None:
         lines += [f"| band-level error of the stick–slip runs (dB RMS) | {_fmt(b['stick_slip_error_db'])} | "
                   f"{_fmt(f['stick_slip_error_db'])} |"]
+    if f.get("reduced_model_spectral_error_db") is not None and report.faithful_fit:
+        lines += [f"| spectral error of the reduced model at its own fit (dB; selection ran on it) | | "
+                  f"{_fmt(f['reduced_model_spectral_error_db'])} |"]
     lines += [""]
+    if report.faithful_fit:
+        lines += ["The extended model's errors are the faithful model's at the faithful fit (below).", ""]
     if report.timings_s:
         lines += ["Time per phase: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s"
                                                  for k, v in report.timings_s.items()), ""]
@@ -81,6 +86,7 @@ def report_markdown(report: CloseLoopReport, figure: str | None, material_figure
     if not report.effects:
         lines += ["None: no candidate explained the residual by the criterion.", ""]
     lines += [x for e in report.effects for x in (_effect(e), "")]
+    lines += _faithful_lines(report.faithful_fit)
     if report.rejected:
         lines += ["## Candidates not added", ""] + [x for e in report.rejected for x in (_effect(e), "")]
     sections = (("Unexplained", report.unexplained, "No line stands out of the final model's residual in 3 runs."),
@@ -111,15 +117,33 @@ def report_markdown(report: CloseLoopReport, figure: str | None, material_figure
         lines += ["## Error per run (dB)", "",
                   "Steady-sliding runs: weighted RMS over the bins; stick–slip runs: RMS of the band levels. "
                   "Estimation floor: a perfect model's error from the Welch estimate's scatter alone.", "",
-                  "| run | error | before | after | estimation floor | truth's own |", "|---|---|---|---|---|---|"]
+                  "| run | error | before | after | after, reduced model | estimation floor | truth's own |",
+                  "|---|---|---|---|---|---|---|"]
         lines += [f"| {r['run']} | {r['error']} | {r['before_db']:.2f} | {r['after_db']:.2f} | "
-                  f"{_fmt(r['estimation_floor_db'])} | {_fmt(r['truth_db'])} |" for r in report.per_run] + [""]
+                  f"{_fmt(r.get('reduced_after_db'))} | {_fmt(r['estimation_floor_db'])} | {_fmt(r['truth_db'])} |"
+                  for r in report.per_run] + [""]
     if figure:
         lines += ["## Residual spectra before and after", "", f"![residual spectra]({figure})", ""]
     if material_figures:
         lines += ["## Hysteresis residuals before and after", ""]
         lines += [f"![hysteresis residuals]({f})" for f in material_figures] + [""]
     return "\n".join(lines)
+
+
+def _faithful_lines(info: dict) -> list[str]:
+    """The faithful fit's table: per rail and parameter the reported value ± 2σ, the reduced model's value
+    and the reduced-minus-faithful difference (never the answer)."""
+    if not info:
+        return []
+    lines = ["## Faithful fit (the reported parameters)", "",
+             "After selection on the reduced model, each rail refitted on the faithful model at its converged "
+             "step; the shared effect parameters jointly with the friction of the rail with most runs.", "",
+             "| rail | model | parameter | faithful ± 2σ | reduced model | reduced − faithful |",
+             "|---|---|---|---|---|---|"]
+    for rail, r in info.items():
+        lines += [f"| {rail} ({r['kind']}) | {r['model']} | {n} | {r['faithful'][n]:.4g} ± {r['pm_2sigma'][n]:.2g} | "
+                  f"{r['reduced'][n]:.4g} | {r['reduced_minus_faithful'][n]:+.3g} |" for n in r["unknowns"]]
+    return lines + [""]
 
 
 def _leftover_lines(left: dict | None) -> list[str]:

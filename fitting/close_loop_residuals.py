@@ -57,12 +57,15 @@ def estimation_floor_db(data: RailRuns, sample_rate_hz: float) -> float:
     return float(10 / math.log(10) * math.sqrt(polygamma(1, nu / 2)))
 
 
-def faithful_verdict(group: LineGroup, data: RailRuns, psd_fine: dict[str, np.ndarray], min_runs: int = 3) -> dict:
+def faithful_verdict(group: LineGroup, data: RailRuns, psd_fine: dict[str, np.ndarray], min_runs: int = 3,
+                     sign: float = 1.0) -> dict:
     """Whether a residual line of the reduced model is still there against the faithful model.
 
     In each of its runs the line survives when the measured level stands at least half the line's
     strength there above the faithful model's (best of ±1 bin). A followed line (order or fixed) must
     survive in ``min_runs`` runs, a single line in its run; otherwise it is the reduced model's error.
+    ``sign`` −1: a negative line (model above the data) survives where the faithful model stands that
+    high above the measured level (``above_faithful_db`` is then the faithful model above the data).
 
     Args:
         psd_fine: the faithful model's PSD (F,) of each run the line is in.
@@ -74,7 +77,7 @@ def faithful_verdict(group: LineGroup, data: RailRuns, psd_fine: dict[str, np.nd
         i, k = index[line.run_id], int(np.argmin(np.abs(f - line.frequency_hz)))
         near = slice(max(k - 1, 0), k + 2)
         fine_db = 10 * np.log10(psd_fine[line.run_id][near] + data.noise[i])
-        seen[line.run_id] = float(np.max(data.db[i, near] - fine_db))
+        seen[line.run_id] = float(np.max(sign * (data.db[i, near] - fine_db)))
     strength = {line.run_id: line.strength_db for line in group.lines}
     survives = [rid for rid, s in seen.items() if s >= 0.5 * strength[rid]]
     need = 1 if group.kind == "single" else min_runs

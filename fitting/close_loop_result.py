@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import tomllib
+from pathlib import Path
 
 import numpy as np
 
-from jaxchain.params import DriveParams, EffectParams, ZenerParams
+from jaxchain.errors import DatasetError
+from jaxchain.params import DriveParams, EffectParams, ZenerParams, load_params
 
 from .friction import RailRuns
 
@@ -26,6 +29,8 @@ class KnownTruth:
     friction: dict[str, tuple[float, float, float]]
     effects: frozenset[str] = frozenset()
     effect_params: EffectParams = EffectParams()
+    left_out: tuple[str, ...] = ()
+    """Effects the data hold that no model term represents (the truth's own error leaves them out)."""
 
 
 @dataclasses.dataclass
@@ -57,8 +62,12 @@ class CloseLoopReport:
         per_run: per run its error's kind (``bins``; ``band levels`` on stick–slip rails), before and
             after, the estimation floor (a perfect model's error from the Welch scatter alone) and
             the truth's own error where the truth is known.
+        faithful_fit: per rail, the final stage's refit on the faithful model
+            (:mod:`fitting.close_loop_faithful`): its unknowns, values, std, ±2σ, the reduced model's
+            values and the reduced-minus-faithful difference, the model and step; empty without it.
         fitted: the final model: ``material`` (paper units), ``effects``, ``effect_params`` (SI)
-            and ``friction`` per rail.
+            and ``friction`` per rail — the faithful fit's values where it ran, with
+            ``friction_pm_2sigma`` and ``reporting_model`` per rail.
         per_run_before_db, per_run_after_db: the error of every run (dB; see ``per_run``).
         timings_s: wall time per phase.
         data: the prepared runs per rail, residual_before, residual_after: the simulated PSD per
@@ -79,6 +88,7 @@ class CloseLoopReport:
     band_misfit: list[dict] = dataclasses.field(default_factory=list)
     material_residual: dict = dataclasses.field(default_factory=dict)
     per_run: list[dict] = dataclasses.field(default_factory=list)
+    faithful_fit: dict = dataclasses.field(default_factory=dict)
     fitted: dict = dataclasses.field(default_factory=dict)
     per_run_before_db: dict[str, float] = dataclasses.field(default_factory=dict)
     per_run_after_db: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -92,7 +102,69 @@ class CloseLoopReport:
         section, per-run errors (when there are runs) and phase times."""
         out = {k: getattr(self, k) for k in ("dataset", "baseline", "effects", "unexplained", "final", "fitted",
                                               "rejected", "weak_lines", "negative_lines", "coarse_model_lines",
-                                              "band_misfit", "material_residual", "per_run")}
+                                              "band_misfit", "material_residual", "per_run",
+                                              "faithful_fit")}
         if self.per_run_before_db:
             out |= {"per_run_before_db": self.per_run_before_db, "per_run_after_db": self.per_run_after_db}
         return out | {"timings_s": self.timings_s}
+
+
+HIDDEN_EFFECTS = {
+    "maxwell2": ("maxwell2", {"k3_N_per_mm": ("maxwell2_k_N_per_m", 1e3),
+                              "d3_Ns_per_mm": ("maxwell2_d_Ns_per_m", 1e3)}),
+    "drive_ripple": ("drive_ripple", {"ratio": ("ripple_ratio", 1.0), "a": ("ripple_amplitude", 1.0)}),
+    "fixed_line": ("fixed_ripple", {"f0_hz": ("fixed_ripple_hz", 1.0), "a": ("fixed_ripple_amplitude", 1.0)}),
+}
+"""hidden.toml's effect kinds (the shared datasets' generator) → the registry's effect and, per key, its
+field (SI) and the factor from the generator's unit."""
+
+UNMODELLED = {"pitch_pattern": "element rest lengths repeating a pattern along the chain (the catalog's "
+                               "pitch_pattern acts at the sprocket only)"}
+"""hidden.toml's kinds no model term represents: the truth leaves them out and says so."""
+
+
+def load_truth(path: str | Path, rails) -> KnownTruth:
+    """The truth of a shared dataset: ``truth.toml`` (params.toml's format: material, drive, friction per
+    rail) and ``hidden.toml`` beside it when present (``[[effect]]`` tables of :data:`HIDDEN_EFFECTS`).
+
+    Args:
+        path: truth.toml, or the folder holding it.
+        rails: the rails the dataset's runs use; each needs a ``[friction.<rail>]`` table.
+
+    Raises:
+        DatasetError: naming the file, the table or key, and what was expected.
+    """
+    path = Path(path)
+    truth_file = path / "truth.toml" if path.is_dir() else path
+    pset = load_params(truth_file)
+    missing = sorted(set(rails) - set(pset.friction))
+    if missing:
+        raise DatasetError(truth_file, f"[friction.{missing[0]}]",
+                           f"missing; expected μ0, G, H of every rail the runs use ({', '.join(sorted(rails))})")
+    friction = {r: (float(f.mu0), float(f.G_s_per_m), float(f.H_m_per_N)) for r, f in pset.friction.items()}
+    hidden_file = truth_file.parent / "hidden.toml"
+    effects, fields, left_out = set(), {}, []
+    if hidden_file.exists():
+        try:
+            doc = tomllib.loads(hidden_file.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise DatasetError(hidden_file, None, f"not valid TOML: {exc}") from None
+        for i, eff in enumerate(doc.get("effect", [])):
+            where = f"[[effect]] {i + 1}"
+            kind = eff.get("kind") if isinstance(eff, dict) else None
+            if kind in UNMODELLED:
+                left_out.append(f"{kind}: {UNMODELLED[kind]}")
+                continue
+            if kind not in HIDDEN_EFFECTS:
+                raise DatasetError(hidden_file, f"{where}, kind",
+                                   f"expected one of {', '.join(sorted(HIDDEN_EFFECTS) + sorted(UNMODELLED))}, "
+                                   f"got {kind!r}")
+            name, keys = HIDDEN_EFFECTS[kind]
+            for key, (field, factor) in keys.items():
+                value = eff.get(key)
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise DatasetError(hidden_file, f"{where} ({kind}), {key}", f"expected a number, got {value!r}")
+                fields[field] = float(value) * factor
+            effects.add(name)
+    return KnownTruth(pset.material, pset.drive, friction, frozenset(effects), EffectParams(**fields),
+                      tuple(left_out))

@@ -63,6 +63,12 @@ data made with 0.00536 (−26 %) at its Levenberg–Marquardt optimum (the steps
 an impact of 11.9 to data made with 17.1 (−30 %): the analysis model's compromise, not the fit's; the
 fidelity ladder (issue 13) is to remove it. The pitch deviation came out +9 %."""
 
+TRUTH_RATIO = 1.25
+"""The final error (the faithful model's, K = 5 at its converged step, the data's fidelity) against the
+truth's own there. Not 1.2: the ripple ratio is read off the line and held, 15.731 against 15.748
+(−0.11 %), and at the faithful model that alone costs 2.41 against 1.97 dB at the true amplitude
+(measured); the fit ends at 2.37 dB."""
+
 _MADE: dict = {}
 
 
@@ -119,7 +125,7 @@ def test_names_the_effect_in_the_data(name, tmp_path_factory, tmp_path):
     for key in FITTED[name]:
         assert doc["effects"][0]["params"][key] == pytest.approx(getattr(fx, key), rel=REL[key]), key
     if name != "stribeck":  # its rail vibrates in stick–slip: its error is the band levels' (no bins)
-        assert doc["final"]["spectral_error_db"] <= 1.2 * _truth_error(doc)
+        assert doc["final"]["spectral_error_db"] <= TRUTH_RATIO * _truth_error(doc)
         assert doc["final"]["spectral_error_db"] < doc["baseline"]["spectral_error_db"]
 
 
@@ -227,3 +233,22 @@ def test_state_of_other_settings_is_refused(tmp_path_factory, tmp_path):
     report = close_loop(ds, build_model(ds.rig, K), load_params(), dataclasses.replace(other, run_in_s=4.0),
                         state_dir=tmp_path, restart=True, progress=False, log=lambda m: None)
     assert report.effects == []
+
+
+def test_faithful_fit_moves_the_effect_towards_the_truth(tmp_path_factory, tmp_path):
+    """The final stage refits the ripple amplitude with rail A's friction on the faithful model (K = 5, the
+    data's fidelity): from the K = 10 compromise (−26 % on these data) towards the value the data were made
+    with, and the reduced model's value is reported beside it."""
+    effects, fx, runs = CASES["drive_ripple"]
+    doc = _REPORTS.get("drive_ripple") or _close_loop(_dataset(tmp_path_factory, "drive_ripple", effects, fx, runs),
+                                                        tmp_path, effects, fx)
+    e = doc["effects"][0]
+    truth = fx.ripple_amplitude
+    faithful, reduced = e["params"]["ripple_amplitude"], e["reduced_model_params"]["ripple_amplitude"]
+    assert abs(faithful - truth) < abs(reduced - truth)
+    assert e["pm_2sigma"]["ripple_amplitude"] > 1e-3 * truth  # a real uncertainty, not the LM's round-off
+    fit = doc["faithful_fit"]["A"]
+    assert fit["model"].startswith(f"K={K_DATA} ")
+    assert fit["unknowns"] == ["mu0", "G_s_per_m", "H_m_per_N", "ripple_amplitude"]
+    assert fit["reduced_minus_faithful"]["ripple_amplitude"] == pytest.approx(reduced - faithful, rel=1e-9)
+    assert doc["fitted"]["effect_params"]["ripple_amplitude"] == faithful

@@ -1,0 +1,146 @@
+"""The close loop's last stage: the reported parameters at the faithful model, not the reduced one's compromise.
+
+Selection runs on the reduced model (it finds the basin and judges candidates). Fitted there, an
+effect's amplitude takes up the reduction's error: on rig-example K = 4 fits a drive ripple of 0.0030
+to data made with 0.006, and rail B's G comes out −27 % (issue 13). So after selection each rail is
+refitted on the faithful model (``faithful_segment_links``, the full chain by default) at the step
+:func:`fitting.fidelity.converged_step` picks, from the reduced model's values:
+
+* the steady rail with most fitted runs: its μ0, G, H **jointly with the accepted run effects' fitted
+  parameters** (the amplitudes they trade off against), one forward-mode Jacobian then Broyden
+  updates (:func:`fitting.fidelity.fine_gradient_fit`); the effects are of the drive and the chain,
+  shared by the rails, so the other rails hold them;
+* the other steady rails: μ0, G, H alone, the same way;
+* stick–slip rails: μ0, G by the coarse grid corrected to the faithful model's band statistics
+  (:func:`fitting.fidelity.fine_stick_slip_fit`).
+
+The std of each parameter is that of the fine fit: Gauss–Newton on the misfit with the Welch bins'
+correlation, the shift a half step would cause and the step the descent stopped short of
+(:func:`fitting.fidelity.fit_std`). The reduced-minus-faithful difference is reported beside it.
+Each rail's progress is saved in its own :class:`jaxchain.resume.ResumeState`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from jaxchain.effects import REGISTRY
+from jaxchain.model import ChainModel
+from jaxchain.params import EffectParams, field_floats
+from jaxchain.resume import Fingerprint, ResumeState
+
+from .close_loop_candidates import RunModel
+from .fidelity import FineResult, fine_gradient_fit, fine_stick_slip_fit
+from .friction import FRICTION_NAMES, RailRuns, RailSimulator
+
+
+@dataclasses.dataclass(frozen=True)
+class FaithfulFit:
+    """Result of :func:`faithful_refit`.
+
+    Attributes:
+        model: the run model at the faithful fit (friction per rail, effect parameters).
+        psd: the faithful model's PSD (B, F) of every run of each rail at it.
+        info: JSON-able, per rail: the unknowns, the values with std, the reduced model's values
+            and the reduced-minus-faithful difference, the faithful model and step.
+    """
+
+    model: RunModel
+    psd: dict[str, np.ndarray]
+    info: dict
+
+    def to_json(self) -> dict:
+        """What the close loop's state keeps (with :meth:`from_json`, the same result)."""
+        return {"friction": {r: list(v) for r, v in self.model.friction.items()},
+                "effect_params": field_floats(self.model.effect_params),
+                "psd": {r: np.asarray(p).tolist() for r, p in self.psd.items()}, "info": self.info}
+
+    @classmethod
+    def from_json(cls, doc: dict, current: RunModel) -> FaithfulFit:
+        """The fit saved by :meth:`to_json`, on the run model ``current`` it started from."""
+        model = dataclasses.replace(current, friction={r: (v[0], v[1], v[2]) for r, v in doc["friction"].items()},
+                                    effect_params=EffectParams(**doc["effect_params"]))
+        return cls(model, {r: np.asarray(p) for r, p in doc["psd"].items()}, doc["info"])
+
+
+def fitted_effect_names(decisions: list[dict]) -> tuple[str, ...]:
+    """The fitted parameters (EffectParams fields) of the run effects the decisions accepted; those read
+    off a line (ratio, cavities) stay held: a gradient does not move a line's frequency (on a virtual rig
+    a ratio 0.11 % off stayed there in 3 iterations, 15.731 → 15.733 against 15.748)."""
+    return tuple(f for d in decisions if d["accepted"] for f in REGISTRY[d["name"]].fitted)
+
+
+def effect_rail(data: dict[str, RailRuns], steady: list[str], fit_speed_from_m_s: float) -> str | None:
+    """The steady rail with most runs the gradient fit uses (at or above ``fit_speed_from_m_s``): it fits the
+    shared effect parameters."""
+    fast = {r: sum(run.speed_m_s >= fit_speed_from_m_s for run in data[r].runs) for r in steady}
+    return max(fast, key=lambda r: (fast[r], len(data[r].runs))) if fast else None
+
+
+def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRuns], steady: list[str],
+                   current: RunModel, effect_names: tuple[str, ...], *, iterations: int, fit_speed_from_m_s: float,
+                   state_dir: Path | None, fingerprint: dict, restart: bool, progress: bool,
+                   log=print) -> FaithfulFit:
+    """Refit every rail on the faithful model ``fine`` from ``current`` (the reduced model's fit).
+
+    Args:
+        effect_names: the effect parameters fitted with the friction of :func:`effect_rail` (held elsewhere).
+        iterations: Broyden iterations after the first Jacobian.
+        state_dir: where each rail's progress is saved (``.close_loop_faithful_<rail>_state.json``).
+        fingerprint: the close loop's options, part of each state's fingerprint.
+    """
+    lead = effect_rail(data, steady, fit_speed_from_m_s)
+    order = ([lead] if lead else []) + [r for r in sorted(data) if r != lead]
+    model, psd, info = current, {}, {}
+    for rail in order:
+        names = FRICTION_NAMES + (effect_names if rail == lead else ())
+        theta_c = np.array(list(model.friction[rail]) + [getattr(model.effect_params, n) for n in names[3:]], float)
+        state = ResumeState(None if state_dir is None else Path(state_dir) / f".close_loop_faithful_{rail}_state.json",
+                            Fingerprint.of("close-loop faithful", options=fingerprint | {
+                                "rail": rail, "names": list(names), "start": theta_c.tolist(),
+                                "effects": sorted(model.effects), "effect_params": field_floats(model.effect_params),
+                                "fine_segments": fine.segments, "iterations": iterations}), restart=restart)
+        spec = model.spec(rail, names)
+        theta_range = np.stack([theta_c * 1.6, theta_c * 0.5])
+        d = data[rail]
+        kind = "steady" if rail in steady else "stick–slip"
+        log(f"phase 5: faithful fit, rail {rail} ({kind}) — {', '.join(names)} on K={fine.segment_links} "
+            f"from the K={coarse.segment_links} values")
+        if rail in steady:
+            fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in d.runs])
+            fit_data = d.subset(fast) if fast.sum() >= 2 else d
+            res = fine_gradient_fit(RailSimulator(coarse, fit_data, spec, theta_range), fine, d, fit_data, theta_c,
+                                    theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
+                                    state=state, progress=progress)
+            runs = fit_data.runs
+        else:
+            span = np.array([0.3 * abs(theta_c[0]), 2.0 * abs(theta_c[1]), 0.0]) / 3
+            res = fine_stick_slip_fit(RailSimulator(coarse, d, spec, theta_range), fine, d, theta_c,
+                                      np.zeros(3), theta_range, span=span, points=5, rounds=2, compare=False,
+                                      state=state, progress=progress)
+            runs = d.runs
+        model = _with(model, rail, names, res.theta)
+        psd[rail] = res.psd
+        info[rail] = _rail_info(rail, names, theta_c, res, kind, [r.run_id for r in runs])
+    return FaithfulFit(model, psd, info)
+
+
+def _with(m: RunModel, rail: str, names: tuple[str, ...], theta: np.ndarray) -> RunModel:
+    """The run model with ``names`` of ``rail`` set to ``theta`` (friction first, then effect fields)."""
+    mu0, G, H = (float(x) for x in theta[:3])
+    friction = dict(m.friction) | {rail: (mu0, G, H)}
+    fx = dataclasses.replace(m.effect_params, **{n: float(x) for n, x in zip(names[3:], theta[3:])})
+    return dataclasses.replace(m, friction=friction, effect_params=fx)
+
+
+def _rail_info(rail: str, names, theta_c: np.ndarray, res: FineResult, kind: str, runs: list[str]) -> dict:
+    """The report's record of one rail's faithful fit."""
+    value = lambda x: {n: float(v) for n, v in zip(names, x)}  # noqa: E731
+    return {"rail": rail, "kind": kind, "fitted_runs": runs, "unknowns": list(names), "faithful": value(res.theta),
+            "std": value(res.std), "pm_2sigma": value(2 * res.std), "reduced": value(theta_c),
+            "reduced_minus_faithful": value(theta_c - res.theta), "model": res.info["reporting_model"],
+            "dt_s": res.info["reporting_dt_s"], "step": res.info["step"],
+            "iterations": res.info.get("fine_iterations")}
