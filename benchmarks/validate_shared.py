@@ -109,16 +109,21 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                 for k, tk in MATERIAL_SI.items():
                     if k in fitted.get("material", {}):
                         rows.append(_row(ds, "close-loop", k, truth["material"][tk], fitted["material"][k], None, sec))
+                sigma2 = fitted.get("friction_pm_2sigma", {})  # the faithful fit's, where it ran
                 for rail, f in fitted.get("friction", {}).items():
                     for k in ("mu0", "G_s_per_m", "H_m_per_N"):
-                        rows.append(_row(ds, "close-loop", f"{rail}.{k}", truth["friction"][rail][k], f[k], None, sec))
+                        two = sigma2.get(rail, {}).get(k)
+                        rows.append(_row(ds, "close-loop", f"{rail}.{k}", truth["friction"][rail][k], f[k],
+                                         None if not two else two / 2, sec))
                 params = fitted.get("effect_params", {})
+                effect_2sigma = {k: v for e in rep.get("effects", []) for k, v in e.get("pm_2sigma", {}).items()}
                 for eff in hidden.get("effect", []):
                     for key, value in eff.items():
                         field = HIDDEN_TO_FIELD.get((eff["kind"], key))
                         if field is not None:
-                            rows.append(_row(ds, "close-loop", field[0], value * field[1], params.get(field[0]), None,
-                                             sec))
+                            two = effect_2sigma.get(field[0])
+                            rows.append(_row(ds, "close-loop", field[0], value * field[1], params.get(field[0]),
+                                             None if not two else two / 2, sec))
                 found = [e["name"] for e in rep.get("effects", [])]
                 kinds = [e["kind"] for e in hidden.get("effect", [])]
                 rows.append({"dataset": ds, "command": "close-loop", "parameter": "effects added",

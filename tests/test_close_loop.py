@@ -133,7 +133,9 @@ def test_control_dataset_gets_no_effect(tmp_path_factory, tmp_path):
     doc = _close_loop(_dataset(tmp_path_factory, "control", set(), EffectParams(), FAST), tmp_path)
     assert doc["effects"] == []
     assert doc["unexplained"] == []
-    assert doc["final"]["spectral_error_db"] == pytest.approx(doc["baseline"]["spectral_error_db"])
+    # nothing added: the reduced model ends where it began; the reported (faithful) model fits better
+    assert doc["final"]["reduced_model_spectral_error_db"] == pytest.approx(doc["baseline"]["spectral_error_db"])
+    assert doc["final"]["spectral_error_db"] <= TRUTH_RATIO * _truth_error(doc)
 
 
 FIXED = EffectParams(fixed_ripple_amplitude=_draw(0.008, 0.012), fixed_ripple_hz=37.0)
