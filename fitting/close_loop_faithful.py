@@ -109,23 +109,33 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
         kind = "steady" if rail in steady else "stick–slip"
         log(f"phase 5: faithful fit, rail {rail} ({kind}) — {', '.join(names)} on K={fine.segment_links} "
             f"from the K={coarse.segment_links} values")
-        if rail in steady:
-            fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in d.runs])
-            fit_data = d.subset(fast) if fast.sum() >= 2 else d
-            res = fine_gradient_fit(RailSimulator(coarse, fit_data, spec, theta_range), fine, d, fit_data, theta_c,
-                                    theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
-                                    state=state, progress=progress)
-            runs = fit_data.runs
-        else:
-            span = np.array([0.3 * abs(theta_c[0]), 2.0 * abs(theta_c[1]), 0.0]) / 3
-            res = fine_stick_slip_fit(RailSimulator(coarse, d, spec, theta_range), fine, d, theta_c,
-                                      np.zeros(3), theta_range, span=span, points=5, rounds=2, compare=False,
-                                      state=state, progress=progress)
-            runs = d.runs
-        model = _with(model, rail, names, res.theta)
-        psd[rail] = res.psd
-        info[rail] = _rail_info(rail, names, theta_c, res, kind, [r.run_id for r in runs])
+        done = state.get("result")  # a rail finished before an interruption
+        if done is None:
+            res, runs = _fit_rail(coarse, fine, d, spec, theta_c, theta_range, rail in steady, iterations,
+                                  fit_speed_from_m_s, state, progress)
+            done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(),
+                    "info": _rail_info(rail, names, theta_c, res, kind, runs)}
+            state["result"] = done
+        model = _with(model, rail, names, np.asarray(done["theta"]))
+        psd[rail] = np.asarray(done["psd"])
+        info[rail] = done["info"]
     return FaithfulFit(model, psd, info)
+
+
+def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: bool, iterations: int,
+              fit_speed_from_m_s: float, state: ResumeState, progress: bool) -> tuple[FineResult, list[str]]:
+    """One rail's fine fit (gradient on a steady rail, the corrected grid on a stick–slip one) and its runs."""
+    if steady:
+        fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in d.runs])
+        fit_data = d.subset(fast) if fast.sum() >= 2 else d
+        res = fine_gradient_fit(RailSimulator(coarse, fit_data, spec, theta_range), fine, d, fit_data, theta_c,
+                                theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
+                                state=state, progress=progress)
+        return res, [r.run_id for r in fit_data.runs]
+    span = np.array([0.3 * abs(theta_c[0]), 2.0 * abs(theta_c[1]), 0.0]) / 3
+    res = fine_stick_slip_fit(RailSimulator(coarse, d, spec, theta_range), fine, d, theta_c, np.zeros(3), theta_range,
+                              span=span, points=5, rounds=2, compare=False, state=state, progress=progress)
+    return res, [r.run_id for r in d.runs]
 
 
 def _with(m: RunModel, rail: str, names: tuple[str, ...], theta: np.ndarray) -> RunModel:
