@@ -116,6 +116,9 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
             done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(),
                     "info": _rail_info(rail, names, theta_c, res, kind, runs)}
             state["result"] = done
+            if not done["info"]["moved"]:
+                log(f"phase 5: rail {rail}: the faithful fit took no step from the K={coarse.segment_links} values "
+                    f"(its Jacobian or grid found no descent); they are reported, and its std is not a real one")
         model = _with(model, rail, names, np.asarray(done["theta"]))
         psd[rail] = np.asarray(done["psd"])
         info[rail] = done["info"]
@@ -149,7 +152,10 @@ def _with(m: RunModel, rail: str, names: tuple[str, ...], theta: np.ndarray) -> 
 def _rail_info(rail: str, names, theta_c: np.ndarray, res: FineResult, kind: str, runs: list[str]) -> dict:
     """The report's record of one rail's faithful fit."""
     value = lambda x: {n: float(v) for n, v in zip(names, x)}  # noqa: E731
-    return {"rail": rail, "kind": kind, "fitted_runs": runs, "unknowns": list(names), "faithful": value(res.theta),
+    # a descent that took no step: on rig-example's rail A the K = 1 forward-mode Jacobian came out
+    # ~1e11 dB per scaled unit (tangents that grow over 40 s), the Gauss–Newton step ~1e-10, refused
+    return {"rail": rail, "kind": kind, "moved": bool(np.any(res.theta != theta_c)),
+            "fitted_runs": runs, "unknowns": list(names), "faithful": value(res.theta),
             "std": value(res.std), "pm_2sigma": value(2 * res.std), "reduced": value(theta_c),
             "reduced_minus_faithful": value(theta_c - res.theta), "model": res.info["reporting_model"],
             "dt_s": res.info["reporting_dt_s"], "step": res.info["step"],

@@ -143,6 +143,11 @@ def _faithful_lines(info: dict) -> list[str]:
     for rail, r in info.items():
         lines += [f"| {rail} ({r['kind']}) | {r['model']} | {n} | {r['faithful'][n]:.4g} ± {r['pm_2sigma'][n]:.2g} | "
                   f"{r['reduced'][n]:.4g} | {r['reduced_minus_faithful'][n]:+.3g} |" for n in r["unknowns"]]
+    stuck = [rail for rail, r in info.items() if not r.get("moved", True)]
+    if stuck:
+        lines += ["", f"**Not refitted:** the faithful fit of rail(s) {', '.join(stuck)} took no step from the reduced "
+                      "model's values (no descent found); those values are reported and their ±2σ is no real "
+                      "uncertainty."]
     return lines + [""]
 
 

@@ -254,3 +254,14 @@ def test_faithful_fit_moves_the_effect_towards_the_truth(tmp_path_factory, tmp_p
     assert fit["unknowns"] == ["mu0", "G_s_per_m", "H_m_per_N", "ripple_amplitude"]
     assert fit["reduced_minus_faithful"]["ripple_amplitude"] == pytest.approx(reduced - faithful, rel=1e-9)
     assert doc["fitted"]["effect_params"]["ripple_amplitude"] == faithful
+
+
+def test_report_says_when_the_faithful_fit_took_no_step():
+    """A faithful descent that found no step reports the reduced values and says their ±2σ is not real."""
+    from fitting.close_loop_report import _faithful_lines
+
+    row = {"kind": "steady", "model": "K=1 dt=5e-05s", "unknowns": ["mu0"], "faithful": {"mu0": 0.18},
+           "pm_2sigma": {"mu0": 1e-9}, "reduced": {"mu0": 0.18}, "reduced_minus_faithful": {"mu0": 0.0}}
+    assert not any("Not refitted" in x for x in _faithful_lines({"A": row | {"moved": True}}))
+    text = "\n".join(_faithful_lines({"A": row | {"moved": False}}))
+    assert "Not refitted:** the faithful fit of rail(s) A took no step" in text
