@@ -153,7 +153,7 @@ def _rail_info(rail: str, names, theta_c: np.ndarray, res: FineResult, kind: str
     """The report's record of one rail's faithful fit."""
     value = lambda x: {n: float(v) for n, v in zip(names, x)}  # noqa: E731
     # a descent that took no step: on rig-example's rail A the K = 1 forward-mode Jacobian came out
-    # ~1e11 dB per scaled unit (tangents that grow over 40 s), the Gauss–Newton step ~1e-10, refused
+    # ~1e11 dB per scaled unit (not the spectra's sensitivity), the Gauss–Newton step ~1e-10, refused
     return {"rail": rail, "kind": kind, "moved": bool(np.any(res.theta != theta_c)),
             "fitted_runs": runs, "unknowns": list(names), "faithful": value(res.theta),
             "std": value(res.std), "pm_2sigma": value(2 * res.std), "reduced": value(theta_c),
