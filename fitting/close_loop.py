@@ -406,7 +406,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                                          for k in _effect_fields(current.effects)}
     if report.faithful_fit:
         report.fitted["friction_pm_2sigma"] = {r: {k: i["pm_2sigma"][k] for k in FRICTION_NAMES}
-                                               for r, i in report.faithful_fit.items()}
+                                               for r, i in report.faithful_fit.items() if i["moved"]}
         report.fitted["reporting_model"] = {r: i["model"] for r, i in report.faithful_fit.items()}
     report.data = data
     report.timings_s = timings
@@ -474,6 +474,8 @@ def _record_faithful_effects(report: CloseLoopReport, info: dict) -> None:
                 e["reduced_model_params"] = {f: e["params"][f] for f in fields}
                 e["params"] = e["params"] | {f: rail["faithful"][f] for f in fields}
                 e["pm_2sigma"] = e.get("pm_2sigma", {}) | {f: rail["pm_2sigma"][f] for f in fields}
+                if not rail["moved"]:  # no step taken: neither fit's Gauss–Newton std is an uncertainty
+                    e["pm_2sigma"] = {k: v for k, v in e["pm_2sigma"].items() if k not in fields}
                 e["fitted_at"] = f"faithful model {rail['model']}, jointly with rail {rail['rail']}'s friction"
 
 
