@@ -35,26 +35,17 @@ import pandas as pd
 
 COMMANDS = ("fit-hysteresis", "fit-friction", "close-loop")
 MATERIAL_SI = {"p1": "p1_N_per_mm", "p2": "p2_N_per_mm", "p3": "p3_Ns_per_mm", "p4": "p4_per_mm", "p5": "p5_s_per_mm"}
-# hidden.toml's effect parameters (the generator's units) → the registry's fields (SI) and the factor
-HIDDEN_TO_FIELD = {
-    ("maxwell2", "k3_N_per_mm"): ("maxwell2_k_N_per_m", 1e3),
-    ("maxwell2", "d3_Ns_per_mm"): ("maxwell2_d_Ns_per_m", 1e3),
-    ("drive_ripple", "ratio"): ("ripple_ratio", 1.0),
-    ("drive_ripple", "a"): ("ripple_amplitude", 1.0),
-    ("pitch_pattern", "c"): ("pitch_cavities", 1.0),
-}
 
 
 def hidden_field_values(eff: dict, pitch_m: float) -> list[tuple[str, float]]:
-    """(field, truth in SI) of a hidden.toml effect: its scalars by HIDDEN_TO_FIELD; a pitch pattern's eps
-    (link order) as the first harmonic it makes (the sprocket meets the links in falling index order)."""
-    out = [(HIDDEN_TO_FIELD[eff["kind"], k][0], v * HIDDEN_TO_FIELD[eff["kind"], k][1])
-           for k, v in eff.items() if (eff["kind"], k) in HIDDEN_TO_FIELD]
-    if eff["kind"] == "pitch_pattern":
-        from jaxchain.effects import pitch_pattern_fields
+    """(field, truth in SI) of a hidden.toml effect, for the fields close-loop reports (fitted or held);
+    an effect outside the catalog (the generator's fixed line) gives all its fields."""
+    from fitting.close_loop_result import hidden_effect_fields
+    from jaxchain.effects import REGISTRY
 
-        out.append(("pitch_deviation_m", pitch_pattern_fields(eff["eps"][::-1], pitch_m)["pitch_deviation_m"]))
-    return out
+    name, fields = hidden_effect_fields(eff, pitch_m)
+    shown = set(REGISTRY[name].fitted + REGISTRY[name].held) or set(fields)
+    return [(f, v) for f, v in fields.items() if f in shown]
 
 
 def _run(argv: list[str], log) -> float:
@@ -94,7 +85,7 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                                  ["fit-friction", str(ds_dir), "--out", str(o / "friction"),
                                   "--hysteresis-fit", str(hyst)]),
                 "close-loop": (o / "close_loop" / "report.json",
-                               ["close-loop", str(ds_dir), "--out", str(o / "close_loop")]),
+                               ["close-loop", str(ds_dir), "--out", str(o / "close_loop"), "--truth", str(ds_dir)]),
             }
             for command in COMMANDS:
                 result, args = steps[command]
@@ -122,14 +113,20 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                 for k, tk in MATERIAL_SI.items():
                     if k in fitted.get("material", {}):
                         rows.append(_row(ds, "close-loop", k, truth["material"][tk], fitted["material"][k], None, sec))
+                sigma2 = fitted.get("friction_pm_2sigma", {})  # the faithful fit's, where it ran
                 for rail, f in fitted.get("friction", {}).items():
                     for k in ("mu0", "G_s_per_m", "H_m_per_N"):
-                        rows.append(_row(ds, "close-loop", f"{rail}.{k}", truth["friction"][rail][k], f[k], None, sec))
+                        two = sigma2.get(rail, {}).get(k)
+                        rows.append(_row(ds, "close-loop", f"{rail}.{k}", truth["friction"][rail][k], f[k],
+                                         None if not two else two / 2, sec))
                 params = fitted.get("effect_params", {})
                 pitch_m = tomllib.loads((ds_dir / "dataset.toml").read_text())["chain"]["pitch_m"]
+                effect_2sigma = {k: v for e in rep.get("effects", []) for k, v in e.get("pm_2sigma", {}).items()}
                 for eff in hidden.get("effect", []):
                     for field, value in hidden_field_values(eff, pitch_m):
-                        rows.append(_row(ds, "close-loop", field, value, params.get(field), None, sec))
+                        two = effect_2sigma.get(field)
+                        rows.append(_row(ds, "close-loop", field, value, params.get(field),
+                                         None if not two else two / 2, sec))
                 found = [e["name"] for e in rep.get("effects", [])]
                 kinds = [e["kind"] for e in hidden.get("effect", [])]
                 rows.append({"dataset": ds, "command": "close-loop", "parameter": "effects added",
