@@ -64,7 +64,15 @@ from .close_loop_candidates import (
 )
 from .close_loop_faithful import FaithfulFit, faithful_refit, fitted_effect_names
 from .close_loop_judge import judge_candidate
-from .close_loop_residuals import band_misfit, estimation_floor_db, faithful_verdict, line_groups, negative_lines
+from .close_loop_residuals import (
+    band_misfit,
+    estimation_floor_db,
+    faithful_verdict,
+    fixed_line_bins,
+    line_groups,
+    negative_lines,
+    without_lines,
+)
 from .close_loop_result import CloseLoopReport, KnownTruth
 from .friction import (
     FRICTION_NAMES,
@@ -320,14 +328,17 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             if not cands:
                 break
             rnd = {"first": len(decisions),
-                   "candidates": [candidate_json(c) for c in cands[:cfg.candidates_per_round]]}
+                   "candidates": [candidate_json(c) for c in cands[:cfg.candidates_per_round]],
+                   "fixed_lines": fixed_line_bins(groups)}
             state["round"] = rnd
+        judged = {r: without_lines(data[r], [tuple(x) for x in rnd.get("fixed_lines", [])]) for r in steady}
         for cand in map(candidate_from_json, rnd["candidates"]):
             if any(d["name"] == cand.name for d in decisions[rnd["first"]:]):
                 continue  # decided before an interruption
             log(f"phase 4: candidate {cand.name} — {cand.evidence}")
-            decisions.append(judge_candidate(model, data, steady, current, {r: evals[r][0] for r in steady}, cand,
-                                             cfg, state, len(decisions), progress))
+            decisions.append(judge_candidate(model, data | judged, steady, current,
+                                             {r: evals[r][0] for r in steady}, cand, cfg, state, len(decisions),
+                                             progress))
             state["decisions"] = decisions
         # keep only the best accepted effect of this round; the others are tried again from the extended model
         this_round = decisions[rnd["first"]:]

@@ -8,10 +8,14 @@
   Welch estimate, from the estimate's scatter alone (its degrees of freedom).
 * **The faithful model's verdict** on a line (:func:`faithful_verdict`): a line
   the reduced model alone produces is its own error, not the rig's.
+* **Fixed lines' bins** (:func:`fixed_line_bins`, :func:`without_lines`): left
+  out of the candidates' fits and judgements, since no catalog effect explains
+  a line fixed in Hz.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -82,3 +86,35 @@ def faithful_verdict(group: LineGroup, data: RailRuns, psd_fine: dict[str, np.nd
     survives = [rid for rid, s in seen.items() if s >= 0.5 * strength[rid]]
     need = 1 if group.kind == "single" else min_runs
     return {"survives": len(survives) >= need, "above_faithful_db": seen}
+
+
+FIXED_LINE_HALF_WIDTH_BINS = 2
+"""Half width (bins) of the band a fixed line's Hann-windowed peak spreads over."""
+
+
+def fixed_line_bins(groups: list[LineGroup]) -> list[tuple[str, float]]:
+    """(run id, frequency Hz) of every line of the fixed-frequency groups and of their companions.
+
+    A line fixed in Hz whatever the speed is locked to no order, so no catalog effect explains it
+    (each one is locked to the chain's motion): left in, it weighs on every candidate's fit and
+    judgement alike — an amplitude fitted to make up for its sidebands, a held-out gain diluted by
+    it — so candidates are fitted and judged without its bins (:func:`without_lines`).
+    """
+    out = []
+    for g in groups:
+        if g.kind == "fixed":
+            out += [(line.run_id, line.frequency_hz) for grp in (g, *(c for _, c in g.companions))
+                    for line in grp.lines]
+    return out
+
+
+def without_lines(data: RailRuns, lines: list[tuple[str, float]],
+                  half_width_bins: int = FIXED_LINE_HALF_WIDTH_BINS) -> RailRuns:
+    """``data`` with zero weight in ±``half_width_bins`` around each (run id, frequency Hz) of its runs."""
+    weights = np.array(data.weights, float)
+    df = float(data.frequency_Hz[1] - data.frequency_Hz[0])
+    row = {r.run_id: i for i, r in enumerate(data.runs)}
+    for run_id, f in lines:
+        if run_id in row:
+            weights[row[run_id], np.abs(data.frequency_Hz - f) <= (half_width_bins + 0.5) * df] = 0.0
+    return dataclasses.replace(data, weights=weights)

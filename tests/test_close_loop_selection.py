@@ -139,3 +139,21 @@ def test_sidebands_and_harmonics_belong_to_their_line():
     assert by_kind[("order", 17.3)].companions == ()
     assert [c["relation"] for c in by_kind[("fixed", 37.0)].to_json()["companions"]] == [
         r for r, _ in by_kind[("fixed", 37.0)].companions]
+
+    # the fixed line and its companions are left out of the candidates' fits and judgements; the gear line is not
+    from fitting.close_loop_residuals import fixed_line_bins, without_lines
+    from fitting.friction import RailRuns
+
+    out = fixed_line_bins(parents)
+    assert sorted(out) == sorted((line.run_id, line.frequency_hz) for g in (by_kind[("fixed", 37.0)],
+                                 *(c for _, c in by_kind[("fixed", 37.0)].companions)) for line in g.lines)
+    assert not any(f == pytest.approx(17.3 * base[rid]["sprocket"]) for rid, f in out)
+    f = np.arange(410) * res
+    order = tuple(runs.values())
+    d = RailRuns("A", order, f, np.ones((len(order), f.size)), np.ones(len(order)), np.ones((len(order), f.size)),
+                 14.0, 5.0)
+    w = without_lines(d, out).weights
+    for i, r in enumerate(order):
+        theirs = [x for rid, x in out if rid == r.run_id]
+        near = np.array([any(abs(x - fi) <= 2.5 * res for x in theirs) for fi in f])
+        assert np.array_equal(w[i] == 0, near)  # ±2 bins around each of the run's own lines, nothing else
