@@ -42,7 +42,7 @@ class FineDescent:
 
     Attributes:
         z: the end point in scaled unknowns (k,); cost: its sum of squares;
-        residuals: (R,) and jacobian: (R, k) there (the Broyden-updated one); iterations: done.
+        residuals: (R,) and jacobian: (R, k) there; iterations: done; jacobians: true Jacobians evaluated.
     """
 
     z: np.ndarray
@@ -50,21 +50,31 @@ class FineDescent:
     residuals: np.ndarray
     jacobian: np.ndarray
     iterations: int
+    jacobians: int = 1
 
 
 def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, state: ResumeState | None = None,
-                    key: str = "fine", progress: bool = False, label: str = "fine descent") -> FineDescent:
-    """Levenberg–Marquardt from ``z0`` with one true Jacobian and Broyden's rank-one updates after it.
+                    key: str = "fine", progress: bool = False, label: str = "fine descent", refresh_every: int = 0,
+                    cost_rtol: float = 0.0, std=None, std_fraction: float = 0.1) -> FineDescent:
+    """Levenberg–Marquardt from ``z0`` with true Jacobians and Broyden's rank-one updates between them.
 
     The fine model costs 14× the coarse one per simulation and its forward-mode Jacobian about four
     simulations more; Broyden's update J ← J + (Δr − J·s) sᵀ / (sᵀ s) after every trial step s makes
-    J exact along the directions tried, so each iteration costs one simulation.  λ follows
-    :data:`fitting._lm.SPECTRAL`.  The state (z, λ, cost, r, J) is kept in ``state[key]`` after every
-    iteration, so a rerun resumes where it stopped.
+    J exact along the directions tried, so an iteration costs one simulation.  Along the others it
+    goes stale: with ``refresh_every`` > 0 a fresh Jacobian is taken after that many Broyden updates
+    and whenever a step on an updated one is refused.  The descent stops at ``iterations``, or when
+    an accepted step lowers the cost by less than ``cost_rtol`` (relative) or moves every unknown
+    by less than ``std_fraction`` of its standard deviation ``std(J, r)`` (k,): a step the data
+    cannot tell from zero.  λ follows :data:`fitting._lm.SPECTRAL`.  The state (z, λ, cost, r, J)
+    is kept in ``state[key]`` after every iteration, so a rerun resumes where it stopped.
 
     Args:
         residuals: z (1, k) → r (1, R); jacobian: z (1, k) → (1, R, k).
         z0: start, (k,).
+
+    Returns:
+        the end point; its Jacobian is a fresh one when ``refresh_every`` > 0 (taken at the end if
+        the last was updated), so the std and the remaining step use the true local slope.
     """
     rule = SPECTRAL
     saved = None if state is None else state.get(key)
@@ -72,13 +82,25 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         z = np.asarray(z0, float)[None]
         r = residuals(z)
         saved = {"z": z[0].tolist(), "lam": rule.initial, "cost": float(np.sum(r**2)), "r": r[0].tolist(),
-                 "J": jacobian(z)[0].tolist(), "iteration": 0, "stopped": False}
+                 "J": jacobian(z)[0].tolist(), "iteration": 0, "stopped": False, "updates": 0, "jacobians": 1}
         if state is not None:
             state[key] = saved
     z, r, J = (np.asarray(saved[k], float) for k in ("z", "r", "J"))
     lam, cost, it, stopped = float(saved["lam"]), float(saved["cost"]), int(saved["iteration"]), saved["stopped"]
+    updates, jacobians = int(saved.get("updates", 0)), int(saved.get("jacobians", 1))
+
+    def keep():
+        if state is not None:
+            state[key] = {"z": z.tolist(), "lam": lam, "cost": cost, "r": r.tolist(), "J": J.tolist(),
+                          "iteration": it, "stopped": stopped, "updates": updates, "jacobians": jacobians}
+
+    def fresh():
+        nonlocal J, updates, jacobians
+        J, updates, jacobians = jacobian(z[None])[0], 0, jacobians + 1
+
     bar = tqdm(total=iterations, initial=it, desc=label, disable=not progress, leave=False)
     while it < iterations and not stopped:
+        stale = updates > 0  # J has had Broyden updates since its last evaluation
         with jax.enable_x64(True):
             step = np.asarray(damped_step(jnp.asarray(J[None]), jnp.asarray(r[None]), jnp.asarray([lam]),
                                           jnp.ones(len(z)), rule))[0]
@@ -86,18 +108,27 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         cost_t = float(np.sum(r_t**2)) if np.all(np.isfinite(r_t)) else np.inf
         if np.isfinite(cost_t) and step @ step > 0:
             J = J + np.outer(r_t - r - J @ step, step) / (step @ step)
-        if cost_t < cost:
+            updates += 1
+        accepted = cost_t < cost
+        small = bool(np.linalg.norm(step) < rule.step_tol)
+        if accepted:
+            small |= cost - cost_t < cost_rtol * cost
+            if std is not None:
+                small |= bool(np.all(np.abs(step) < std_fraction * std(J, r_t)))
             z, r, cost, lam = z + step, r_t, cost_t, lam * rule.accept
         else:
             lam *= rule.reject
         it += 1
-        stopped = bool(np.linalg.norm(step) < rule.step_tol)
-        if state is not None:
-            state[key] = {"z": z.tolist(), "lam": lam, "cost": cost, "r": r.tolist(), "J": J.tolist(),
-                          "iteration": it, "stopped": stopped}
+        stopped = small
+        if refresh_every > 0 and not stopped and (updates >= refresh_every or (stale and not accepted)):
+            fresh()
+        keep()
         bar.update(1)
     bar.close()
-    return FineDescent(z, cost, r, J, it)
+    if refresh_every > 0 and updates:
+        fresh()
+        keep()
+    return FineDescent(z, cost, r, J, it, jacobians)
 
 
 def welch_noise(samples: int, segment: int) -> tuple[float, float]:
@@ -260,21 +291,61 @@ def comparison_models(coarse, fine) -> list:
     return [out[k] for k in sorted(out, reverse=True)]
 
 
-def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarray, theta_range: np.ndarray, *,
+FINE_REFRESH = 3
+"""Broyden updates between fresh fine Jacobians (and a fresh one after a refused step on an updated one)."""
+
+FINE_COST_RTOL = 1e-3
+"""The fine descent stops when an accepted step lowers the cost by less than this (relative)."""
+
+FINE_STD_FRACTION = 0.1
+"""… or when it moves every unknown by less than this fraction of its standard deviation."""
+
+
+def fine_start(residuals, candidates_z: np.ndarray, state: ResumeState | None, key: str = "fine_start") -> dict:
+    """The fine model's cost of every candidate start (C, k) in one batched simulation; the best, kept.
+
+    A coarse rung's optimum may lie in another basin of the fine model's loss than the truth (the
+    resonances move with the tension, and the reduction moves them), so the fine descent starts
+    from whichever of the coarse ends and best start-grid points the fine model itself scores best.
+    """
+    saved = None if state is None else state.get(key)
+    if saved is None:
+        costs = np.sum(residuals(np.asarray(candidates_z, float)) ** 2, axis=1)
+        costs = np.where(np.isfinite(costs), costs, np.inf)
+        saved = {"candidates": np.asarray(candidates_z, float).tolist(), "costs": costs.tolist(),
+                 "best": int(np.argmin(costs))}
+        if state is not None:
+            state[key] = saved
+    return saved
+
+
+def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.ndarray, theta_range: np.ndarray, *,
                       prior, prior_weight: float, iterations: int, compare: bool, state: ResumeState | None,
                       progress: bool) -> FineResult:
-    """Steady-sliding rail: descend on the fine model at its converged step from the coarse optimum ``theta_c``."""
+    """Steady-sliding rail: descend on the fine model at its converged step from the best of ``candidates``.
+
+    Args:
+        candidates: (C, 3) starts for the fine stage, the coarse optimum first (its step is
+            converged at that point and the coarse-vs-fine difference is taken from it).
+    """
     from .friction import RailSimulator, scaled_residuals
     from .spectra import SEGMENT_S, spectral_residuals
 
     spec = coarse_sim.spec
     scale = spec.scale
+    candidates = np.atleast_2d(np.asarray(candidates, float))
+    theta_c = candidates[0]
     conv = converged_step(fine_model, fit_data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2)
     fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"])
     label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)}"
     res, jac = scaled_residuals(fine, prior, prior_weight)
-    fd = broyden_descent(res, jac, theta_c / scale, iterations=iterations, state=state, key="fine",
-                         progress=progress, label=label)
+    chosen = fine_start(res, candidates / scale, state)
+    z0 = np.asarray(chosen["candidates"][chosen["best"]])
+    s_eff, corr = welch_noise(fine.samples - fine.start, int(round(SEGMENT_S * fine_model.rig.sample_rate_hz)))
+    bins = int(np.count_nonzero(fit_data.weights))
+    fd = broyden_descent(res, jac, z0, iterations=iterations, state=state, key="fine", progress=progress,
+                         label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL,
+                         std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION)
     theta = fd.z * scale
     finer = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=fine.dt_s / 2)
     psd_finer = np.asarray(finer.psd(jnp.asarray(theta[None], jnp.float32)))[0]
@@ -282,9 +353,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarra
     r_finer = np.asarray(spectral_residuals(psd_finer, d.db, d.noise, d.weights), float).reshape(-1)
     r_finer = np.concatenate([r_finer, fd.residuals[r_finer.size:]])  # the prior's entries do not change
     shift = parameter_shift(fd.jacobian, fd.residuals, r_finer)
-    s_eff, corr = welch_noise(fine.samples - fine.start, int(round(SEGMENT_S * fine_model.rig.sample_rate_hz)))
     short = remaining_step(fd.jacobian, fd.residuals)
-    std_z, _, parts = fit_std(fd.jacobian, fd.residuals, int(np.count_nonzero(d.weights)), corr, shift)
+    std_z, _, parts = fit_std(fd.jacobian, fd.residuals, bins, corr, shift)
     std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
     all_fine = fine if len(data.runs) == len(fit_data.runs) else RailSimulator(fine_model, data, spec, theta_range,
                                                                                dt_s=fine.dt_s)
@@ -309,7 +379,10 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, theta_c: np.ndarra
                            halved[halved.model != reporting]], ignore_index=True)
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
-            "fine_iterations": fd.iterations, "fine_cost": fd.cost,
+            "fine_iterations": fd.iterations, "fine_jacobians": fd.jacobians, "fine_cost": fd.cost,
+            "fine_start": {"candidates": [dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, c * scale)))
+                                          for c in np.asarray(chosen["candidates"])],
+                           "fine_costs": chosen["costs"], "chosen": chosen["best"]},
             "coarse": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c))),
             "coarse_minus_fine": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c - theta))),
             "std_parts": {"residual_variance_per_dof": parts["s2"], "effective_bins": parts["n_eff"],

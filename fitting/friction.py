@@ -387,7 +387,8 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                  starts: int = 5, descents: int = 1, iterations: int = 5, fit_speed_from_m_s: float = 0.15,
                  prior_weight: float = 0.0, grid_points: int = 5, grid_rounds: int = 3,
                  effects: frozenset[str] = frozenset(), effect_params: EffectParams = EffectParams(),
-                 fine_model: ChainModel | None = None, fine_iterations: int = 3, compare: bool = True,
+                 fine_model: ChainModel | None = None, fine_iterations: int = 12, fine_starts: int = 3,
+                 compare: bool = True,
                  state_dir: Path | None = None, restart: bool = False, progress: bool = True) -> FrictionFit:
     """Fit μ0, G, H of every rail (or ``rails``) to the rail's runs.
 
@@ -430,7 +431,8 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                 "fit_speed_from_m_s": fit_speed_from_m_s, "prior_weight": prior_weight, "grid_points": grid_points,
                 "grid_rounds": grid_rounds}
     if fine_model is not None:
-        settings |= {"fine_segments": fine_model.segments, "fine_iterations": fine_iterations, "compare": compare}
+        settings |= {"fine_segments": fine_model.segments, "fine_iterations": fine_iterations,
+                     "fine_starts": fine_starts, "compare": compare}
     coarse = "" if fine_model is None else f" · coarse K={model.segment_links}"
     for rail in rails:
         t0 = time.perf_counter()
@@ -464,7 +466,9 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
             landscape[rail] = (cand, descent.start_costs)
             method = "Levenberg–Marquardt, forward-mode Jacobian"
             if fine_model is not None:
-                fine = fine_gradient_fit(sim, fine_model, data, fit_data, theta, theta_range, prior=start,
+                others = [c for c in cand[np.argsort(descent.start_costs)] if not np.allclose(c, theta)]
+                candidates = np.concatenate([theta[None], np.asarray(others)[:fine_starts]])
+                fine = fine_gradient_fit(sim, fine_model, data, fit_data, candidates, theta_range, prior=start,
                                          prior_weight=prior_weight, iterations=fine_iterations, compare=compare,
                                          state=state, progress=progress)
                 method += f", then Broyden updates on the fine model {fine.info['reporting_model']}"
