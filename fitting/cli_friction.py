@@ -44,8 +44,12 @@ def register(sub) -> None:
     p.add_argument("--fine-segment-links", type=int, default=1,
                    help="links per segment of the fine model that reports the parameters, at its converged time "
                         "step (default 1, the full chain; 0: no fine stage, the coarse model reports)")
-    p.add_argument("--fine-iterations", type=int, default=4,
-                   help="iterations on the fine model (one fine Jacobian, then Broyden updates)")
+    p.add_argument("--fine-iterations", type=int, default=12,
+                   help="at most this many iterations on the fine model (Broyden updates, a fresh fine Jacobian "
+                        "every 3 and after a refused step; stopped earlier once the steps are negligible)")
+    p.add_argument("--fine-starts", type=int, default=3,
+                   help="best start-grid points scored on the fine model beside the coarse optimum; the fine "
+                        "descent starts from the best of them")
     p.add_argument("--no-compare", action="store_true",
                    help="skip the comparison across models and steps at the fitted parameters")
     p.add_argument("--prior-weight", type=float, default=0.0, help="weight of friction.csv as a prior")
@@ -78,7 +82,8 @@ def _run(args: argparse.Namespace) -> int:
         fit = fit_friction(ds, material, pset.drive, model, rails=args.rails, run_in_s=args.run_in,
                            starts=args.starts, descents=args.descents, iterations=args.iterations,
                            fit_speed_from_m_s=args.fit_speed_from, prior_weight=args.prior_weight,
-                           fine_model=fine, fine_iterations=args.fine_iterations, compare=not args.no_compare,
+                           fine_model=fine, fine_iterations=args.fine_iterations, fine_starts=args.fine_starts,
+                           compare=not args.no_compare,
                            state_dir=args.out, restart=args.restart)
     except StaleStateError as exc:
         print(f"jaxchain fit-friction: error: {exc}", file=sys.stderr)
