@@ -4,8 +4,9 @@ import jax
 import numpy as np
 import pytest
 from scipy import signal
+from scipy.optimize import least_squares
 
-from fitting.fidelity import broyden_descent, fit_std, parameter_shift, statistics_std
+from fitting.fidelity import broyden_descent, fit_std, parameter_shift, remaining_step, statistics_std
 from jaxchain import FrictionParams, build_model, load_params, load_rig
 from jaxchain.convergence import TOLERANCE, converged_time_step, record_statistics
 from jaxchain.params import ParameterSet
@@ -109,7 +110,25 @@ def test_statistics_std_of_a_linear_statistics_model_is_the_least_squares_one():
     assert std[2] == 0.0
 
 
-def test_broyden_descent_resumes_where_it_was_interrupted(tmp_path):
+def test_broyden_descent_with_fresh_jacobians_reaches_a_nonlinear_optimum_and_stops_on_negligible_steps():
+    rng = np.random.default_rng(6)
+    t = np.linspace(0, 1, 50)
+    truth = np.array([1.0, -2.0])
+    y = np.exp(truth[0] + truth[1] * t) + rng.normal(scale=0.01, size=t.size)
+    res = lambda z: np.exp(z[:, :1] + z[:, 1:] * t[None]) - y[None]  # noqa: E731
+    jac = lambda z: np.stack([np.exp(z[:, :1] + z[:, 1:] * t[None]),  # noqa: E731
+                              t[None] * np.exp(z[:, :1] + z[:, 1:] * t[None])], axis=-1)
+    best = least_squares(lambda z: res(z[None])[0], np.zeros(2), xtol=1e-14, ftol=1e-14).x  # independent reference
+    std = lambda J, r: fit_std(J, r, t.size, 1.0)[0]  # noqa: E731
+    out = broyden_descent(res, jac, np.zeros(2), iterations=60, refresh_every=2, std=std, std_fraction=0.1)
+    assert out.jacobians > 1 and out.iterations < 60  # it refreshed, and stopped before the ceiling
+    np.testing.assert_allclose(out.jacobian, jac(out.z[None])[0])  # the end point's Jacobian is a true one
+    np.testing.assert_array_less(np.abs(out.z - best), 0.1 * std(out.jacobian, out.residuals) + 1e-6)
+    assert np.abs(remaining_step(out.jacobian, out.residuals)).max() < 0.1 * std(out.jacobian, out.residuals).min()
+
+
+@pytest.mark.parametrize("refresh", [0, 2])
+def test_broyden_descent_resumes_where_it_was_interrupted(tmp_path, refresh):
     rng = np.random.default_rng(5)
     A = rng.normal(size=(30, 3))
     y = A @ np.array([0.5, 1.0, -1.0]) + rng.normal(scale=0.1, size=30)
@@ -123,15 +142,16 @@ def test_broyden_descent_resumes_where_it_was_interrupted(tmp_path):
         return z @ A.T - y[None]
 
     jac = lambda z: J0[None]  # noqa: E731
-    whole = broyden_descent(res, jac, np.zeros(3), iterations=8)
+    kw = {"refresh_every": refresh}
+    whole = broyden_descent(res, jac, np.zeros(3), iterations=8, **kw)
     fp = Fingerprint.of("test", options={"case": 5})
     assert whole.iterations >= 3
     stop = calls["n"] + 3  # the start and two iterations, then an interruption
     with pytest.raises(KeyboardInterrupt):
         broyden_descent(lambda z: res(z, fail_at=stop), jac, np.zeros(3), iterations=8,
-                        state=ResumeState(tmp_path / "s.json", fp))
+                        state=ResumeState(tmp_path / "s.json", fp), **kw)
     saved = ResumeState(tmp_path / "s.json", fp).get("fine")
     assert 0 < saved["iteration"] < 8  # it stopped half-way, with its iterations saved
-    resumed = broyden_descent(res, jac, np.zeros(3), iterations=8, state=ResumeState(tmp_path / "s.json", fp))
+    resumed = broyden_descent(res, jac, np.zeros(3), iterations=8, state=ResumeState(tmp_path / "s.json", fp), **kw)
     np.testing.assert_allclose(resumed.z, whole.z, rtol=1e-12)
-    assert resumed.iterations == whole.iterations
+    assert resumed.iterations == whole.iterations and resumed.jacobians == whole.jacobians
