@@ -250,11 +250,13 @@ class FineResult:
 
 
 def converged_step(fine_model, data, spec, theta, theta_range, state: ResumeState | None, key: str,
-                   max_halvings: int) -> dict:
+                   max_halvings: int, float64: bool = False) -> dict:
     """The fine model's step for the rail's runs at theta (:func:`jaxchain.convergence.converged_time_step`), kept.
 
     Halved from the stability step of the whole ``theta_range`` (the simulator's), so that every
-    candidate the fine stage simulates is stable at the chosen step.
+    candidate the fine stage simulates is stable at the chosen step.  ``float64``: simulate the rungs
+    in float64 — in float32 the full chain's rounding alone moves rig-baseline rail A's statistics
+    by 40 % between steps (no halving converges), in float64 by 0.0 % beyond their noise.
     """
     from jaxchain.convergence import converged_time_step
     from jaxchain.simulate import choose_time_step
@@ -266,7 +268,7 @@ def converged_step(fine_model, data, spec, theta, theta_range, state: ResumeStat
         start = choose_time_step(fine_model, as_params(theta_range))[0]
         saved = converged_time_step(fine_model, as_params(theta), duration_s=CONVERGENCE_RUN_S,
                                     run_in_s=CONVERGENCE_RUN_IN_S, max_halvings=max_halvings, effects=spec.effects,
-                                    start_dt_s=start).to_json()
+                                    start_dt_s=start, float64=float64).to_json()
         if state is not None:
             state[key] = saved
     return saved
@@ -335,9 +337,10 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     scale = spec.scale
     candidates = np.atleast_2d(np.asarray(candidates, float))
     theta_c = candidates[0]
-    conv = converged_step(fine_model, fit_data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2)
-    fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"])
-    label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)}"
+    conv = converged_step(fine_model, fit_data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2,
+                          float64=True)
+    fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"], float64=True)
+    label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)} float64"
     res, jac = scaled_residuals(fine, prior, prior_weight)
     chosen = fine_start(res, candidates / scale, state)
     z0 = np.asarray(chosen["candidates"][chosen["best"]])
@@ -347,8 +350,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                          label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL,
                          std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION)
     theta = fd.z * scale
-    finer = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=fine.dt_s / 2)
-    psd_finer = np.asarray(finer.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+    finer = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=fine.dt_s / 2, float64=True)
+    psd_finer = finer.spectra(theta)[0]
     d = fit_data
     r_finer = np.asarray(spectral_residuals(psd_finer, d.db, d.noise, d.weights), float).reshape(-1)
     r_finer = np.concatenate([r_finer, fd.residuals[r_finer.size:]])  # the prior's entries do not change
@@ -357,8 +360,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     std_z, _, parts = fit_std(fd.jacobian, fd.residuals, bins, corr, shift)
     std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
     all_fine = fine if len(data.runs) == len(fit_data.runs) else RailSimulator(fine_model, data, spec, theta_range,
-                                                                               dt_s=fine.dt_s)
-    psd = np.asarray(all_fine.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+                                                                               dt_s=fine.dt_s, float64=True)
+    psd = all_fine.spectra(theta)[0]
     table = None
     noise_db = 10 / np.log(10) / np.sqrt(s_eff)
     if compare:
@@ -369,7 +372,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                 rows[reporting] = psd
             else:
                 sim = RailSimulator(m, data, spec, theta_range)
-                rows[_label(m, sim.dt_s)] = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+                rows[_label(m, sim.dt_s)] = sim.spectra(theta[None])[0]
         keep = np.array([r in fit_data.runs for r in data.runs])
         halved = fidelity_table(data.rail, [r.run_id for r in fit_data.runs], d.frequency_Hz, d.noise, d.psd,
                                 reporting, {reporting: psd[keep], _label(fine_model, finer.dt_s): psd_finer},
@@ -413,7 +416,7 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     fine = RailSimulator(fine_model, data, spec, theta_range, dt_s=conv["dt_s"])
     saved = None if state is None else state.get("fine_offset")
     if saved is None:
-        both = [np.asarray(s.psd(jnp.asarray(theta_c[None], jnp.float32)))[0] for s in (fine, coarse_sim)]
+        both = [s.spectra(theta_c[None])[0] for s in (fine, coarse_sim)]
         saved = (fine.statistics_db(both[0]) - coarse_sim.statistics_db(both[1])).tolist()
         if state is not None:
             state["fine_offset"] = saved
@@ -422,7 +425,7 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     label = f"grid rail {data.rail} · coarse corrected to fine {_label(fine_model, fine.dt_s)}"
     theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds, progress=progress,
                                      state=state, key="fine_grid", target=target, label=label)
-    psd = np.asarray(fine.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+    psd = fine.spectra(theta[None])[0]
     stat_std = statistics_std(coarse_sim, theta, target, span)
     std = np.sqrt(grid_std**2 + stat_std**2 + (theta - theta_c) ** 2)
     table = None
@@ -432,7 +435,7 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
         for m in comparison_models(coarse_sim.model, fine_model):
             if m is not fine_model:
                 sim = coarse_sim if m is coarse_sim.model else RailSimulator(m, data, spec, theta_range)
-                rows[_label(m, sim.dt_s)] = np.asarray(sim.psd(jnp.asarray(theta[None], jnp.float32)))[0]
+                rows[_label(m, sim.dt_s)] = sim.spectra(theta[None])[0]
         table = fidelity_table(data.rail, [r.run_id for r in data.runs], data.frequency_Hz, data.noise, data.psd,
                                reporting, rows, float("nan"))
     names = ("mu0", "G_s_per_m", "H_m_per_N")

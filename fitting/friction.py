@@ -22,6 +22,7 @@ decide: friction.csv was measured before the runs and may have drifted.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -190,8 +191,8 @@ class RailSimulator:
     """
 
     def __init__(self, model: ChainModel, data: RailRuns, spec: ModelSpec, theta_range: np.ndarray,
-                 dt_s: float | None = None):
-        self.model, self.data, self.spec = model, data, spec
+                 dt_s: float | None = None, float64: bool = False):
+        self.model, self.data, self.spec, self.float64 = model, data, spec, float64
         probe = spec.params(data.runs, jnp.asarray(theta_range, jnp.float32))
         probe = jax.tree_util.tree_map(np.asarray, probe)
         self.dt_s, steps, _ = choose_time_step(model, probe, dt_s)  # dt_s: e.g. a converged step
@@ -204,6 +205,16 @@ class RailSimulator:
         self.start = int(round(data.run_in_s * fs))
         self.segment = int(round(SEGMENT_S * fs))
         self.psd = jax.jit(self._psd)
+
+    def precision(self):
+        """(dtype, context) of this simulator's evaluations: float64 inside ``jax.enable_x64`` when ``float64``."""
+        return (jnp.float64, jax.enable_x64(True)) if self.float64 else (jnp.float32, contextlib.nullcontext())
+
+    def spectra(self, theta) -> np.ndarray:
+        """:meth:`psd` at candidates theta (C, len(spec.names)) in the simulator's precision, NumPy (C, B, F)."""
+        dtype, context = self.precision()
+        with context:
+            return np.asarray(self.psd(jnp.asarray(np.atleast_2d(theta), dtype)), float)
 
     def _accel(self, p: ModelParams, n: int, dtype):
         """Tracked-link acceleration (samples, n) of n variants from rest."""
@@ -299,8 +310,13 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
 
     resid_j = jax.jit(resid)
     jac_j = jax.jit(lambda z: jax.jacfwd(lambda dz: resid(z + dz[None, :]))(jnp.zeros(k, z.dtype)))  # (C, R, k)
-    return (lambda z: np.asarray(resid_j(jnp.asarray(z, jnp.float32)), float),
-            lambda z: np.nan_to_num(np.asarray(jac_j(jnp.asarray(z, jnp.float32)), float)))
+    dtype, _ = sim.precision()
+
+    def on_host(f, z):
+        with sim.precision()[1]:
+            return np.asarray(f(jnp.asarray(z, dtype)), float)
+
+    return lambda z: on_host(resid_j, z), lambda z: np.nan_to_num(on_host(jac_j, z))
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
@@ -475,10 +491,10 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
         if fit_data is not data:
             sim = RailSimulator(model, data, spec, theta_range)
         if fine is None:
-            psd = np.asarray(sim.psd(jnp.asarray(np.stack([start, theta]), jnp.float32)))
+            psd = sim.spectra(np.stack([start, theta]))
         else:
             theta, std = fine.theta, fine.std
-            psd = np.stack([np.asarray(sim.psd(jnp.asarray(start[None], jnp.float32)))[0], fine.psd])
+            psd = np.stack([sim.spectra(start[None])[0], fine.psd])
             if fine.table is not None:
                 tables.append(fine.table)
         e_before, e_after = sim.errors_db(psd[0]), sim.errors_db(psd[1])
