@@ -6,8 +6,9 @@ up for the reduction.  So :func:`fitting.friction.fit_friction` with a fine mode
 
 1. evaluates the start grid and takes the first Levenberg–Marquardt iterations on the coarse model;
 2. chooses the fine model's step by convergence (:mod:`jaxchain.convergence`);
-3. descends on the fine model (:func:`broyden_descent`: one fine Jacobian by forward mode, then
-   Broyden's secant updates, so each further iteration costs one fine simulation);
+3. scores the coarse optimum and the best start-grid points on the fine model (:func:`fine_start`)
+   and descends, in float64, from the best of them (:func:`broyden_descent`: a fine Jacobian by
+   forward mode, Broyden's secant updates between fresh ones, stopped when the steps are negligible);
 4. measures how far the reporting model is from a finer one (:func:`fidelity_table`) and widens the
    standard deviation by the parameter shift that difference would cause (:func:`fit_std`).
 

@@ -1,0 +1,92 @@
+"""The friction fit's fidelity ladder recovers friction from data made by a finer model: no inverse crime.
+
+The runs are made by the full chain (K = 1) at half its stability step, with sensor noise, on a
+180-link rig (the built-in rig's layout with shorter straights, so that the full chain is cheap);
+friction.csv reports a drifted characteristic.  The fit's ladder is the built-in one: a coarse
+K = 10 rung for the start grid and the first iterations, the full chain at its own converged step
+(coarser than the data's) reporting.  The truth is drawn by a seeded RNG, away from the start grid.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fitting.friction import (
+    ModelSpec,
+    RailSimulator,
+    fit_friction,
+    friction_csv_start,
+    prepare_rail,
+    scaled_residuals,
+    start_grid,
+)
+from fitting.virtual_rig import run_id, write_virtual_dataset
+from jaxchain import FrictionParams, build_model, load_dataset, load_params
+from jaxchain.params import ParameterSet
+from jaxchain.rig import DEFAULT_RIG_PATH, Run
+from jaxchain.simulate import choose_time_step
+
+LINKS = 180
+DATA_DT_FACTOR = 0.5
+TOLERANCE = {"mu0": 0.03, "G_s_per_m": 0.10, "H_m_per_N": 0.30}
+"""Issue 13's recovery targets on a positive-gradient rail."""
+
+CHI2_3_2SIGMA = 8.02
+"""The 95.45 % point of χ² with 3 degrees of freedom: the joint region of (μ0, G, H) that ±2σ is for one."""
+
+
+def small_rig(path) -> str:
+    """The built-in rig with LINKS links: its four straights shortened so that the layout closes."""
+    text = DEFAULT_RIG_PATH.read_text(encoding="utf-8")
+    straight = (LINKS * 0.0335 - 2 * 1.5708 - 2 * 0.2033) / 4
+    text = text.replace("links = 540", f"links = {LINKS}").replace("length_m = 3.6354", f"length_m = {straight:.6f}")
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def finer_data(tmp_path_factory):
+    rng = np.random.default_rng(13)
+    truth = FrictionParams(rng.uniform(0.15, 0.22), rng.uniform(0.15, 0.35), rng.uniform(1e-4, 3e-4))
+    drift = FrictionParams(truth.mu0 * rng.uniform(1.04, 1.1), truth.G_s_per_m * rng.uniform(0.5, 0.7),
+                           truth.H_m_per_N)
+    base = load_params()
+    pset = ParameterSet(base.material, {"A": truth}, base.drive)
+    runs = [Run(run_id(v, m, "A", 12), v, m, "A", 12) for v, m in ((0.15, 50.0), (0.22, 10.0), (0.30, 50.0))]
+    root = tmp_path_factory.mktemp("ladder")
+    path = write_virtual_dataset(root / "ds", pset, runs, duration_s=14.0, segment_links=1, noise_m_s2=0.005,
+                                 dt_factor=DATA_DT_FACTOR, friction_drift={"A": drift}, seed=5,
+                                 rig_toml=small_rig(root / "rig.toml"))
+    ds = load_dataset(path)
+    data_dt = min(choose_time_step(build_model(ds.rig, 1), dataclasses.replace(
+        pset.for_run(r.speed_m_s, r.load_kg, r.rail, r.teeth)))[0] * DATA_DT_FACTOR for r in runs)
+    return ds, pset, truth, data_dt
+
+
+def test_ladder_recovers_friction_of_a_finer_model_within_the_targets_and_its_2_sigma(finer_data, tmp_path):
+    ds, pset, truth, data_dt = finer_data
+    fit = fit_friction(ds, pset.material, pset.drive, build_model(ds.rig, 10), rails=["A"], run_in_s=5.0, starts=3,
+                       iterations=3, fine_model=build_model(ds.rig, 1), compare=False, state_dir=tmp_path,
+                       progress=False)
+    r = fit.rails["A"]
+    fid = r["fidelity"]
+    assert fid["reporting_segment_links"] == 1 and fid["reporting_dt_s"] > 1.5 * data_dt  # the data is finer
+    names = list(TOLERANCE)
+    theta, true = np.array([r[n] for n in names]), np.array([getattr(truth, n) for n in names])
+    np.testing.assert_array_less(np.abs(theta - true), np.array(list(TOLERANCE.values())) * true)
+    # ±2σ, jointly: the fine model's own loss at the truth exceeds the fit's by at most χ²₃(95.45 %) of
+    # the misfit per degree of freedom (the loss itself, not the Gauss–Newton quadratic behind the std).
+    data = prepare_rail(ds, "A", 5.0, (0.5, 100.0))
+    cand = start_grid(friction_csv_start(ds, "A"), 3)
+    spec = ModelSpec(pset.material, pset.drive)
+    sim = RailSimulator(build_model(ds.rig, 1), data, spec, np.concatenate([cand * 1.6, cand * 0.5]),
+                        dt_s=fid["reporting_dt_s"], float64=True)
+    res, _ = scaled_residuals(sim)
+    cost_fit, cost_truth = np.sum(res(np.stack([theta, true]) / spec.scale) ** 2, axis=1)
+    assert cost_fit == pytest.approx(fid["fine_cost"], rel=1e-6)
+    assert cost_truth - cost_fit <= CHI2_3_2SIGMA * fid["std_parts"]["residual_variance_per_dof"]
+    start = fid["fine_start"]
+    assert len(start["candidates"]) == 4 and start["fine_costs"][start["chosen"]] == min(start["fine_costs"])
+    assert fid["fine_cost"] <= min(start["fine_costs"])
+    assert fit.spectral_error_db["after"] < fit.spectral_error_db["before"]
