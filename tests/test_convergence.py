@@ -6,7 +6,14 @@ import pytest
 from scipy import signal
 from scipy.optimize import least_squares
 
-from fitting.fidelity import broyden_descent, fit_std, parameter_shift, remaining_step, statistics_std
+from fitting.fidelity import (
+    broyden_descent,
+    fine_start,
+    fit_std,
+    parameter_shift,
+    remaining_step,
+    statistics_std,
+)
 from jaxchain import FrictionParams, build_model, load_params, load_rig
 from jaxchain.convergence import TOLERANCE, converged_time_step, record_statistics
 from jaxchain.params import ParameterSet
@@ -155,3 +162,20 @@ def test_broyden_descent_resumes_where_it_was_interrupted(tmp_path, refresh):
     resumed = broyden_descent(res, jac, np.zeros(3), iterations=8, state=ResumeState(tmp_path / "s.json", fp), **kw)
     np.testing.assert_allclose(resumed.z, whole.z, rtol=1e-12)
     assert resumed.iterations == whole.iterations and resumed.jacobians == whole.jacobians
+
+
+def test_fine_start_takes_the_lowest_fine_cost_and_resumes_without_simulating(tmp_path):
+    cands = np.array([[0.0, 0.0], [1.0, 2.0], [3.0, -1.0]])
+    target = np.array([2.9, -1.2])
+    calls = []
+
+    def res(z):
+        calls.append(len(z))
+        return z - target[None]
+
+    fp = Fingerprint.of("test", options={"case": 7})
+    chosen = fine_start(res, cands, ResumeState(tmp_path / "s.json", fp))
+    assert chosen["best"] == 2 and calls == [3]  # one batched evaluation of all candidates
+    np.testing.assert_allclose(chosen["costs"], np.sum((cands - target) ** 2, axis=1))
+    again = fine_start(res, cands, ResumeState(tmp_path / "s.json", fp))
+    assert again == chosen and calls == [3]  # resumed from the saved state
