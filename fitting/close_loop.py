@@ -64,8 +64,15 @@ from .close_loop_candidates import (
 )
 from .close_loop_faithful import FaithfulFit, faithful_refit, fitted_effect_names
 from .close_loop_judge import judge_candidate
+from .close_loop_records import (
+    band_table,
+    effect_fields,
+    material_json,
+    record_decisions,
+    record_errors,
+    record_faithful_effects,
+)
 from .close_loop_residuals import (
-    band_misfit,
     estimation_floor_db,
     faithful_verdict,
     fixed_line_bins,
@@ -76,7 +83,6 @@ from .close_loop_residuals import (
 from .close_loop_result import CloseLoopReport, KnownTruth
 from .friction import (
     FRICTION_NAMES,
-    STAT_BANDS,
     ModelSpec,
     RailRuns,
     RailSimulator,
@@ -241,7 +247,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
 
             diag = diagnose_material(load_hysteresis(dataset.path), progress=progress, restart=restart,
                                      state_file=None if state_dir is None else state_dir / ".material_state.json")
-            mat = _material_json(diag)
+            mat = material_json(diag)
             if state_dir is not None:  # the figures need the diagnosis, which the saved state does not keep
                 for which in ("before", "after"):
                     save_figure_atomic(diag.analysis_figure(which), state_dir / f"material_residuals_{which}.png")
@@ -253,13 +259,13 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         effect_params = EffectParams(**mat["effect_params_SI"])
         report.baseline["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
         report.final["hysteresis_rmse_N"] = mat["final_rmse_N"]
-        _record_decisions(report, mat["decisions"])
+        record_decisions(report, mat["decisions"])
         report.material_residual = mat.get("residual", {}) | {"leftover": mat.get("leftover")}
         for e in report.effects:  # the final model's values (a later effect refits the earlier ones)
-            e["params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields({e["name"]})}
+            e["params"] = {k: float(getattr(effect_params, k)) for k in effect_fields({e["name"]})}
     report.fitted["material"] = {k: float(v) for k, v in material.to_paper_units().items()}
     report.fitted["effects"] = sorted(effects)
-    report.fitted["effect_params"] = {k: float(getattr(effect_params, k)) for k in _effect_fields(effects)}
+    report.fitted["effect_params"] = {k: float(getattr(effect_params, k)) for k in effect_fields(effects)}
     if not dataset.runs:
         report.timings_s = timings
         return report
@@ -292,7 +298,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
 
     t0 = time.perf_counter()
     base_eval = evaluate(current)
-    _record_errors(report.baseline, base_eval, steady)
+    record_errors(report.baseline, base_eval, steady)
     report.per_run_before_db = {run.run_id: float(e) for r in rails for run, e in zip(data[r].runs, base_eval[r][1])}
     report.residual_before = {r: base_eval[r][0] for r in rails}
     timings["baseline_s"] = timings.get("baseline_s", 0.0) + time.perf_counter() - t0
@@ -359,9 +365,9 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     state["timings"] = timings
 
     # 5. the reported parameters at the faithful model (selection stayed on the reduced one)
-    _record_decisions(report, decisions)
+    record_decisions(report, decisions)
     reduced_errors: dict = {}
-    _record_errors(reduced_errors, evals, steady)
+    record_errors(reduced_errors, evals, steady)
     report.final |= reduced_errors | {"reduced_model_" + k: v for k, v in reduced_errors.items()}
     reduced, final = evals, evals
     truth_model: tuple[ChainModel, dict[str, float]] = (model, {})  # the truth's own error: at the reporting model
@@ -383,8 +389,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             faithful.know(data[r], current, refit.psd[r])
         evals = evaluate(current)  # the reduced model at the faithful values: its lines, checked below
         report.faithful_fit = refit.info
-        _record_faithful_effects(report, refit.info)
-        _record_errors(report.final, final, steady)
+        record_faithful_effects(report, refit.info)
+        record_errors(report.final, final, steady)
         truth_model = (faithful.model, {r: refit.info[r]["dt_s"] for r in rails})
 
     # 6. every residual the final model leaves
@@ -405,7 +411,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         report.negative_lines += [g.to_json() | ({"faithful_above_data_db": faithful.margins[id(g)]}
                                                  if id(g) in faithful.margins else {}) for g in sorted(kept, key=rank)]
     report.coarse_model_lines = list(coarse.values())
-    report.band_misfit = _band_table(data, base_eval, final, steady)
+    report.band_misfit = band_table(data, base_eval, final, steady)
     report.per_run = _per_run_table(dataset, data, base_eval, final, steady, truth, *truth_model)
     for row in report.per_run:  # the reduced model at its own fit, beside the reported one
         i = [r.run_id for r in data[row["rail"]].runs].index(row["run"])
@@ -414,7 +420,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     report.fitted["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
     report.fitted["effects"] = sorted(current.effects)
     report.fitted["effect_params"] = {k: float(getattr(current.effect_params, k))
-                                         for k in _effect_fields(current.effects)}
+                                         for k in effect_fields(current.effects)}
     if report.faithful_fit:
         report.fitted["friction_pm_2sigma"] = {r: {k: i["pm_2sigma"][k] for k in FRICTION_NAMES}
                                                for r, i in report.faithful_fit.items() if i["moved"]}
@@ -431,23 +437,8 @@ def _faithful_model(dataset: Dataset, model: ChainModel, cfg: CloseLoopConfig) -
     return cached_model(dataset.rig, cfg.faithful_segment_links)
 
 
-def _record_errors(where: dict, evals: dict, steady: list[str]) -> None:
-    """``spectral_error_db``: weighted RMS dB over the steady rails' runs, bin by bin;
-    ``stick_slip_error_db``: RMS dB of the band levels over the stick–slip rails' runs (None without)."""
-    bins = [e for r in steady for e in evals[r][1]]
-    stats = [e for r in evals if r not in steady for e in evals[r][1]]
-    rms = lambda e: float(np.sqrt(np.mean(np.square(e)))) if e else None  # noqa: E731
-    where["spectral_error_db"], where["stick_slip_error_db"] = rms(bins), rms(stats)
 
 
-def _band_table(data: dict[str, RailRuns], before: dict, after: dict, steady: list[str]) -> list[dict]:
-    """Broadband misfit by band over the steady rails' runs: mean and RMS over runs of the band's mean
-    measured − model level (dB), before and after."""
-    b = np.concatenate([band_misfit(data[r], before[r][0]) for r in steady]) if steady else np.zeros((0, 0))
-    a = np.concatenate([band_misfit(data[r], after[r][0]) for r in steady]) if steady else np.zeros((0, 0))
-    return [{"band_Hz": [lo, hi], "mean_before_db": float(b[:, j].mean()), "rms_before_db": float(np.sqrt(np.mean(
-        b[:, j] ** 2))), "mean_after_db": float(a[:, j].mean()), "rms_after_db": float(np.sqrt(np.mean(a[:, j] ** 2)))}
-            for j, (lo, hi) in enumerate(STAT_BANDS)] if steady else []
 
 
 def _per_run_table(dataset: Dataset, data: dict[str, RailRuns], before: dict, after: dict, steady: list[str],
@@ -473,59 +464,3 @@ def _extended(m: RunModel, decision: dict) -> RunModel:
     """The run model with a decided effect switched on at its fitted parameters."""
     return dataclasses.replace(m, effects=m.effects | {decision["name"]},
                                effect_params=dataclasses.replace(m.effect_params, **decision["params_SI"]))
-
-
-def _record_faithful_effects(report: CloseLoopReport, info: dict) -> None:
-    """The added effects' parameters and ±2σ from the faithful fit (:mod:`fitting.close_loop_faithful`), the
-    reduced model's values beside them."""
-    for e in report.effects:
-        for rail in info.values():
-            fields = [f for f in e["params"] if f in rail["faithful"]]
-            if fields:
-                e["reduced_model_params"] = {f: e["params"][f] for f in fields}
-                e["params"] = e["params"] | {f: rail["faithful"][f] for f in fields}
-                e["pm_2sigma"] = e.get("pm_2sigma", {}) | {f: rail["pm_2sigma"][f] for f in fields}
-                if not rail["moved"]:  # no step taken: neither fit's Gauss–Newton std is an uncertainty
-                    e["pm_2sigma"] = {k: v for k, v in e["pm_2sigma"].items() if k not in fields}
-                e["fitted_at"] = f"faithful model {rail['model']}, jointly with rail {rail['rail']}'s friction"
-
-
-def _record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
-    """Add each effect's last decision to the report's ``effects`` (added) or ``rejected``."""
-    last = {d["name"]: d for d in decisions}
-    for d in last.values():
-        entry = {k: d[k] for k in ("name", "params", "evidence", "criterion_gain")}
-        entry |= {k: d[k] for k in ("fitted_runs", "held_out_runs", "predicted_lines") if k in d}
-        if d.get("std_SI"):
-            entry["pm_2sigma"] = {k: 2.0 * v for k, v in d["std_SI"].items()}
-        (report.effects if d["accepted"] else report.rejected).append(entry)
-
-
-def _material_json(diag) -> dict:
-    """What the close loop keeps of a :class:`fitting.material.MaterialDiagnosis` (JSON-able)."""
-    return {"material_SI": field_floats(diag.params), "enabled": list(diag.effects),
-            "effect_params_SI": field_floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
-            "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
-            "leftover": diag.leftover.to_json_dict(),  # the report's "leftover material residual" section
-            "decisions": [{"name": d.name, "params": d.params, "evidence": d.evidence,
-                           "criterion_gain": d.criterion_gain, "accepted": d.accepted} for d in diag.decisions],
-            "residual": material_residual_json(diag.after)}
-
-
-def material_residual_json(analysis) -> dict:
-    """The final material model's residual (a :class:`fitting.material.ResidualAnalysis`) as the report's
-    section: RMSE against the noise, how much of it is structure, the pooled signature statistics,
-    and the tables by rate, branch and drift (records)."""
-    return {"rmse_N": float(analysis.rmse_N), "noise_N": float(analysis.noise_N),
-            "structure_score": float(analysis.structure_score),
-            "statistics": {k: float(v) for k, v in analysis.statistics.items()},
-            "by_rate": analysis.by_rate.to_dict("records"), "by_branch": analysis.by_branch.to_dict("records"),
-            "drift": analysis.drift.to_dict("records"), "per_test": analysis.per_test.to_dict("records")}
-
-
-def _effect_fields(effects) -> list[str]:
-    from jaxchain.effects import EFFECT_FIELDS
-
-    return [f for e in sorted(effects) for f in EFFECT_FIELDS[e]]
-
-

@@ -169,7 +169,8 @@ def load_truth(path: str | Path, rails, pitch_m: float) -> KnownTruth:
                            f"missing; expected μ0, G, H of every rail the runs use ({', '.join(sorted(rails))})")
     friction = {r: (float(f.mu0), float(f.G_s_per_m), float(f.H_m_per_N)) for r, f in pset.friction.items()}
     hidden_file = truth_file.parent / "hidden.toml"
-    effects, fields = set(), {}
+    effects: set[str] = set()
+    fields: dict[str, float] = {}
     if hidden_file.exists():
         try:
             doc = tomllib.loads(hidden_file.read_text(encoding="utf-8"))
