@@ -3,6 +3,7 @@ one clear line for a malformed truth file."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -10,30 +11,23 @@ import numpy as np
 import pytest
 
 from fitting.close_loop_result import load_truth
+from jaxchain import load_params
 from jaxchain.cli import main
 from jaxchain.errors import DatasetError
+from jaxchain.params import FrictionParams, params_to_toml
 
 SHARED = Path("/work/shared/data")
-TRUTH = """[material]
-p1_N_per_mm = 1200.0
-p2_N_per_mm = 2500.0
-p3_Ns_per_mm = 1000.0
-p4_per_mm = 3.0
-p5_s_per_mm = 1.5
+FRICTION_A = (0.18, 0.25, 0.0002)
 
-[friction.A]
-mu0 = 0.18
-G_s_per_m = 0.25
-H_m_per_N = 0.0002
 
-[drive]
-k_D_N_per_m = 2000000.0
-c_D_Ns_per_m = 400.0
-"""
+def _truth_toml() -> str:
+    """A truth.toml of rail A only: the default parameters with friction A = FRICTION_A."""
+    pset = load_params()
+    return params_to_toml(dataclasses.replace(pset, friction={"A": FrictionParams(*FRICTION_A)}))
 
 
 def _truth(tmp_path: Path, hidden: str | None = None) -> Path:
-    (tmp_path / "truth.toml").write_text(TRUTH)
+    (tmp_path / "truth.toml").write_text(_truth_toml())
     if hidden is not None:
         (tmp_path / "hidden.toml").write_text(hidden)
     return tmp_path / "truth.toml"
@@ -48,8 +42,8 @@ def test_hidden_effects_in_the_registry_units(tmp_path):
     assert t.effect_params.maxwell2_k_N_per_m == 500.0e3  # N/mm → N/m
     assert t.effect_params.maxwell2_d_Ns_per_m == 25000.0e3
     assert (t.effect_params.ripple_ratio, t.effect_params.ripple_amplitude) == (17.3, 0.006)
-    assert float(t.material.p1_N_per_m) == pytest.approx(1200.0e3)
-    assert t.friction == {"A": (0.18, 0.25, 0.0002)}
+    assert float(t.material.p1_N_per_m) == pytest.approx(float(load_params().material.p1_N_per_m))
+    assert t.friction == {"A": FRICTION_A}
     # eps in link order, met by the sprocket in falling order: (0, −1, 1)·10⁻³, one harmonic of (2/3)·|E₁|·p
     assert t.effect_params.pitch_cavities == 3.0
     assert t.effect_params.pitch_deviation_m == pytest.approx(2 / 3 * abs(-1e-3 * np.exp(-2j * np.pi / 3)
