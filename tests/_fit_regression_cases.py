@@ -80,7 +80,8 @@ def close_loop_case(folder: Path) -> dict:
                                  effects=frozenset({"drive_ripple"}), effect_params=fx)
     ds = load_dataset(path)
     cfg = CloseLoopConfig(segment_links=K, run_in_s=4.0, fit_friction=False, effect_iterations=2,
-                          candidates_per_round=1, max_effects=1)
+                          candidates_per_round=1, max_effects=1,
+                          faithful_fit=False)  # the fixture's path: its errors are the analysis model's
     rep = close_loop(ds, build_model(ds.rig, K), load_params(), cfg, state_dir=folder, progress=False,
                      log=lambda m: None)
     doc = report_json(rep)
