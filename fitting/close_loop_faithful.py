@@ -129,8 +129,7 @@ def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: boo
               fit_speed_from_m_s: float, state: ResumeState, progress: bool) -> tuple[FineResult, list[str]]:
     """One rail's fine fit (gradient on a steady rail, the corrected grid on a stick–slip one) and its runs."""
     if steady:
-        fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in d.runs])
-        fit_data = d.subset(fast) if fast.sum() >= 2 else d
+        fit_data = d.gradient_fit_runs(fit_speed_from_m_s)
         res = fine_gradient_fit(RailSimulator(coarse, fit_data, spec, theta_range), fine, d, fit_data, theta_c,
                                 theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
                                 state=state, progress=progress)

@@ -90,6 +90,11 @@ class RailRuns:
         return dataclasses.replace(self, runs=tuple(r for r, k in zip(self.runs, keep) if k), psd=self.psd[keep],
                                    noise=self.noise[keep], weights=self.weights[keep])
 
+    def gradient_fit_runs(self, fit_speed_from_m_s: float) -> RailRuns:
+        """The runs a gradient fit uses: those at ``fit_speed_from_m_s`` and above, or all when fewer than two are."""
+        fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in self.runs])
+        return self.subset(fast) if fast.sum() >= 2 else self
+
 
 def friction_csv_start(ds: Dataset, rail: str) -> np.ndarray:
     """Least-squares (μ0, G, H) through the rail's friction.csv points (H: per N/m of goods load)."""
@@ -473,8 +478,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                                            progress=progress)
                 method += f", coarse grid corrected to the fine model {fine.info['reporting_model']}"
         else:
-            fast = np.array([r.speed_m_s >= fit_speed_from_m_s for r in data.runs])
-            fit_data = data.subset(fast) if fast.sum() >= 2 else data
+            fit_data = data.gradient_fit_runs(fit_speed_from_m_s)
             sim = RailSimulator(model, fit_data, spec, theta_range)
             descent = descend(sim, cand, descents=descents, prior=start, prior_weight=prior_weight,
                               iterations=iterations, state=state, progress=progress, label=f"fit rail {rail}{coarse}")
