@@ -25,7 +25,10 @@ so an interrupted run resumes where it stopped):
    runs it was not fitted on (BIC gain and error) and every line it predicts
    is in the data (:func:`judge_candidate`); then the lines are found again
    from the extended model and the next effect is sought (effects one after
-   another; a deferred candidate is refitted against the extended model).
+   another). Every round looks afresh at the extended model's residual: a candidate rejected or
+   deferred before is proposed again when its lines are still there, since it was judged against a
+   model without the effect added since (one effect's lines can hide another's on the held-out
+   runs); each round adds one effect or ends the search, so this terminates.
 5. **Report.** The error before and after (stick–slip rails by their band
    levels), the effects with their parameters (±2σ), evidence and criterion
    gain, and every residual the final model leaves
@@ -117,7 +120,7 @@ class CloseLoopConfig:
     """After selection, refit every rail's friction with the accepted effects' parameters on the faithful
     model (:mod:`fitting.close_loop_faithful`): the reported ``fitted`` are its values."""
     faithful_iterations: int = 3
-    """Broyden iterations of the faithful fit after its one forward-mode Jacobian."""
+    """Broyden iterations of the faithful fit after its one central-difference Jacobian."""
 
 
 def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, stick_slip: bool = False,
@@ -316,7 +319,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     t0 = time.perf_counter()
     while sum(d["accepted"] for d in decisions) < cfg.max_effects:
         if rnd is None:
-            tried = {d["name"] for d in decisions if not d.get("deferred")}
+            # every round follows an extension: only the effects already in the model are out
+            tried = {d["name"] for d in decisions if d["accepted"]}
             groups: list[LineGroup] = []
             slow: dict[str, float] = {}
             harmonics: dict[str, float] = {}

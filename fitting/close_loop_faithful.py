@@ -7,7 +7,7 @@ refitted on the faithful model (``faithful_segment_links``, the full chain by de
 :func:`fitting.fidelity.converged_step` picks, from the reduced model's values:
 
 * the steady rail with most fitted runs: its μ0, G, H **jointly with the accepted run effects' fitted
-  parameters** (the amplitudes they trade off against), one forward-mode Jacobian then Broyden
+  parameters** (the amplitudes they trade off against), one central-difference Jacobian then Broyden
   updates (:func:`fitting.fidelity.fine_gradient_fit`); the effects are of the drive and the chain,
   shared by the rails, so the other rails hold them;
 * the other steady rails: μ0, G, H alone, the same way;
@@ -151,8 +151,7 @@ def _with(m: RunModel, rail: str, names: tuple[str, ...], theta: np.ndarray) -> 
 def _rail_info(rail: str, names, theta_c: np.ndarray, res: FineResult, kind: str, runs: list[str]) -> dict:
     """The report's record of one rail's faithful fit."""
     value = lambda x: {n: float(v) for n, v in zip(names, x)}  # noqa: E731
-    # a descent that took no step: on rig-example's rail A the K = 1 forward-mode Jacobian came out
-    # ~1e11 dB per scaled unit (not the spectra's sensitivity), the Gauss–Newton step ~1e-10, refused
+    # a descent that took no step: its Jacobian or grid found no descent from the reduced model's values
     return {"rail": rail, "kind": kind, "moved": bool(np.any(res.theta != theta_c)),
             "fitted_runs": runs, "unknowns": list(names), "faithful": value(res.theta),
             "std": value(res.std), "pm_2sigma": value(2 * res.std), "reduced": value(theta_c),

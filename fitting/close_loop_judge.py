@@ -194,6 +194,7 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
                 + ("added" if accepted else "not added: " + "; ".join(reasons)))
     return {"name": cand.name, "params": with_units(values), "params_SI": values,
             "std_SI": dict(zip(cand.unknowns, (float(x) for x in std[rail]))),
+            "judged_against": sorted(current.effects),
             "evidence": evidence, "criterion_gain": float(h["bic_gain"]), "accepted": bool(accepted),
             "fitted_runs": out["fit"], "held_out_runs": out["held"], "predicted_lines": lines,
             "error_before_db": f["error_before_db"], "error_after_db": f["error_after_db"]}

@@ -48,7 +48,7 @@ def record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
     last = {d["name"]: d for d in decisions}
     for d in last.values():
         entry = {k: d[k] for k in ("name", "params", "evidence", "criterion_gain")}
-        entry |= {k: d[k] for k in ("fitted_runs", "held_out_runs", "predicted_lines") if k in d}
+        entry |= {k: d[k] for k in ("fitted_runs", "held_out_runs", "predicted_lines", "judged_against") if k in d}
         if d.get("std_SI"):
             entry["pm_2sigma"] = {k: 2.0 * v for k, v in d["std_SI"].items()}
         (report.effects if d["accepted"] else report.rejected).append(entry)

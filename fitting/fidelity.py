@@ -8,7 +8,7 @@ up for the reduction.  So :func:`fitting.friction.fit_friction` with a fine mode
 2. chooses the fine model's step by convergence (:mod:`jaxchain.convergence`);
 3. scores the coarse optimum and the best start-grid points on the fine model (:func:`fine_start`)
    and descends, in float64, from the best of them (:func:`broyden_descent`: a fine Jacobian by
-   forward mode, Broyden's secant updates between fresh ones, stopped when the steps are negligible);
+   central differences, Broyden's secant updates between fresh ones, stopped when the steps are negligible);
 4. measures how far the reporting model is from a finer one (:func:`fidelity_table`) and widens the
    standard deviation by the parameter shift that difference would cause (:func:`fit_std`).
 
@@ -59,15 +59,15 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
                     cost_rtol: float = 0.0, std=None, std_fraction: float = 0.1) -> FineDescent:
     """Levenberg–Marquardt from ``z0`` with true Jacobians and Broyden's rank-one updates between them.
 
-    The fine model costs 14× the coarse one per simulation and its forward-mode Jacobian about four
-    simulations more; Broyden's update J ← J + (Δr − J·s) sᵀ / (sᵀ s) after every trial step s makes
-    J exact along the directions tried, so an iteration costs one simulation.  Along the others it
-    goes stale: with ``refresh_every`` > 0 a fresh Jacobian is taken after that many Broyden updates
-    and whenever a step on an updated one is refused.  The descent stops at ``iterations``, or when
-    an accepted step lowers the cost by less than ``cost_rtol`` (relative) or moves every unknown
-    by less than ``std_fraction`` of its standard deviation ``std(J, r)`` (k,): a step the data
-    cannot tell from zero.  λ follows :data:`fitting._lm.SPECTRAL`.  The state (z, λ, cost, r, J)
-    is kept in ``state[key]`` after every iteration, so a rerun resumes where it stopped.
+    The fine model costs 14× the coarse one per simulation and its central-difference Jacobian 2k
+    simulations more (batched in one run); Broyden's update J ← J + (Δr − J·s) sᵀ / (sᵀ s) after every
+    trial step s makes J exact along the directions tried, so an iteration costs one simulation.  Along
+    the others it goes stale: with ``refresh_every`` > 0 a fresh Jacobian is taken after that many
+    Broyden updates and whenever a step on an updated one is refused.  The descent stops at
+    ``iterations``, or when an accepted step lowers the cost by less than ``cost_rtol`` (relative) or
+    moves every unknown by less than ``std_fraction`` of its standard deviation ``std(J, r)`` (k,): a
+    step the data cannot tell from zero.  λ follows :data:`fitting._lm.SPECTRAL`.  The state (z, λ,
+    cost, r, J) is kept in ``state[key]`` after every iteration, so a rerun resumes where it stopped.
 
     Args:
         residuals: z (1, k) → r (1, R); jacobian: z (1, k) → (1, R, k).

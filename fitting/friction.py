@@ -4,10 +4,10 @@ Two regimes (MODEL.md 8a):
 
 * **Positive gradient (steady sliding)**: the record is deterministic, so the
   weighted dB spectral residuals (:mod:`fitting.spectra`) of all runs of the
-  rail are differentiated through the simulator in **forward mode**
-  (``jax.jacfwd``: three tangents ride along the scan, no trajectory is
-  stored) and minimised by Levenberg–Marquardt (Gauss–Newton with a trust
-  factor), from the best of several starts evaluated in one vmapped run.
+  rail are minimised by Levenberg–Marquardt (Gauss–Newton with a trust
+  factor) with a Jacobian by central differences over a tenth of each
+  parameter's scale (:data:`JACOBIAN_STEP` says why not ``jax.jacfwd``), from
+  the best of several starts evaluated in one vmapped run.
 * **Negative gradient (stick–slip)**: the record is chaotic and a gradient
   through it is meaningless. The fit compares statistics that are stable
   between realisations — band levels and the RMS, in dB, per run — and
@@ -277,9 +277,8 @@ def descend(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior:
     in the scaled unknowns z = θ/scale, on the weighted dB spectral residuals.
 
     All starts are first simulated at once (one vmapped run); the descents ride
-    in one simulation (C·B variants) too. The residuals of descent c
-    depend on θ_c alone, so k forward-mode tangents — each moving one
-    unknown of every descent — give all C Jacobians in one ``jax.jacfwd``.
+    in one simulation (C·B variants) too, and so do the 2k·C points of
+    their central-difference Jacobians (:func:`scaled_residuals`).
     The progress is kept in ``state[key]`` after every iteration (a
     :class:`jaxchain.resume.ResumeState` saves it; a rerun resumes from it).
 
@@ -294,13 +293,28 @@ def descend(sim: RailSimulator, starts: np.ndarray, *, descents: int = 1, prior:
     return Descent(out.theta * scale, cov * np.outer(scale, scale), out.cost, out.start_costs)
 
 
-def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight: float = 0.0):
+JACOBIAN_STEP = 0.1
+"""Central-difference step of the spectral fits' Jacobian, in scaled unknowns z = θ/scale (a tenth of
+each parameter's natural scale: Δμ0 0.002, ΔG 0.01 s/m, ΔH 10⁻⁵ m/N, Δ ripple amplitude 0.001).
+
+Why differences and not ``jax.jacfwd``: a 40 s record is a long trajectory, and its tangent grows with
+it wherever the dynamics are sensitive. At rig-example's truth, rail A, K = 4
+(``benchmarks/jacobian_probe.py``) the forward-mode entries of the z = 8 run reach 7·10¹³ dB per scaled
+unit (10¹⁰–10¹³ in float64 too), those of v0.30_m50 500–1000, while central differences over ±0.1 are
+2–3 in every run; over ±0.01 they are 15–26 in the sensitive runs (the cost is textured on small
+scales). The fit needs the slope of the spectra over the distances it steps, so it takes the
+secant over ±0.1 — 2k perturbed points of every candidate, simulated in one batched run.
+"""
+
+
+def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight: float = 0.0,
+                     step: float = JACOBIAN_STEP):
     """(residuals, Jacobian) of the scaled unknowns z = θ/scale, host functions in float64 NumPy.
 
     residuals: z (C, k) → weighted dB spectral residuals of every run (C, R) (R = runs × bins, then the
-    prior's k entries if ``prior_weight`` > 0); Jacobian: z (C, k) → (C, R, k) by ``jax.jacfwd``
-    (k tangents ride along the scan), non-finite entries 0.  The residuals of candidate c depend on
-    z_c alone, so k tangents, each moving one unknown of every candidate, give all C Jacobians.
+    prior's k entries if ``prior_weight`` > 0); Jacobian: z (C, k) → (C, R, k), central differences
+    with ``step`` (:data:`JACOBIAN_STEP`) in every unknown, the 2k·C points in one simulation,
+    non-finite entries 0.
     """
     d, scale = sim.data, sim.spec.scale
     k = len(scale)
@@ -314,14 +328,19 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
         return r
 
     resid_j = jax.jit(resid)
-    jac_j = jax.jit(lambda z: jax.jacfwd(lambda dz: resid(z + dz[None, :]))(jnp.zeros(k, z.dtype)))  # (C, R, k)
-    dtype, _ = sim.precision()
+    dtype, context = sim.precision()
 
-    def on_host(f, z):
-        with sim.precision()[1]:
-            return np.asarray(f(jnp.asarray(z, dtype)), float)
+    def residuals(z):
+        with context:
+            return np.asarray(resid_j(jnp.asarray(z, dtype)), float)
 
-    return lambda z: on_host(resid_j, z), lambda z: np.nan_to_num(on_host(jac_j, z))
+    def jacobian(z):
+        z = np.atleast_2d(np.asarray(z, float))
+        moves = step * np.concatenate([np.eye(k), -np.eye(k)])  # (2k, k)
+        r = residuals((z[:, None, :] + moves[None]).reshape(-1, k)).reshape(z.shape[0], 2, k, -1)
+        return np.nan_to_num(np.moveaxis((r[:, 0] - r[:, 1]) / (2 * step), 1, 2))  # (C, R, k)
+
+    return residuals, jacobian
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
@@ -484,7 +503,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                               iterations=iterations, state=state, progress=progress, label=f"fit rail {rail}{coarse}")
             theta, std = descent.theta, np.sqrt(np.clip(np.diag(descent.cov), 0, None))
             landscape[rail] = (cand, descent.start_costs)
-            method = "Levenberg–Marquardt, forward-mode Jacobian"
+            method = "Levenberg–Marquardt, central-difference Jacobian"
             if fine_model is not None:
                 others = [c for c in cand[np.argsort(descent.start_costs)] if not np.allclose(c, theta)]
                 candidates = np.concatenate([theta[None], np.asarray(others)[:fine_starts]])

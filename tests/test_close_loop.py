@@ -58,12 +58,14 @@ CASES = {
 FITTED = {"drive_ripple": ("ripple_amplitude", "ripple_ratio"), "pitch_pattern": ("pitch_deviation_m",),
           "meshing_impact": ("impact_N_s_per_m_s",), "stribeck": ("stribeck_dmu", "stribeck_v_s_m_s")}
 SLOW_CASES = {"pitch_pattern", "meshing_impact", "stribeck"}
-REL = {"ripple_amplitude": 0.35, "ripple_ratio": 0.02, "pitch_deviation_m": 0.25, "impact_N_s_per_m_s": 0.35,
+REL = {"ripple_amplitude": 0.12, "ripple_ratio": 0.02, "pitch_deviation_m": 0.1, "impact_N_s_per_m_s": 0.1,
        "stribeck_dmu": 0.25, "stribeck_v_s_m_s": 0.25}
-"""Recovery tolerances. The amplitudes carry the reduction's bias: K = 10 fits a ripple of 0.00399 to K = 5
-data made with 0.00536 (−26 %) at its Levenberg–Marquardt optimum (the steps after it are refused), and
-an impact of 11.9 to data made with 17.1 (−30 %): the analysis model's compromise, not the fit's; the
-fidelity ladder (issue 13) is to remove it."""
+"""Recovery tolerances of the reported (faithful-model) values: issue 13's 10 % for the amplitudes, the
+ripple's 12 % because its ratio is read off the line and held (15.731 against 15.748, which alone costs
+2.41 against 1.97 dB at the faithful model; the fit ends at −9.6 %, ±2σ 4.3 %). Measured with the
+central-difference Jacobian: ripple −9.6 % (K = 10: −8.8 %), impact −0.8 % (K = 10: −34 %), pitch
++5.3 % (K = 10: +17 %). With the forward-mode Jacobian K = 10 had stopped at a ripple of −26 %, its
+steps refused (docs/friction.md, *Why the fits' Jacobian is a secant*)."""
 
 TRUTH_RATIO = 1.25
 """The final error (the faithful model's, K = 5 at its converged step, the data's fidelity) against the
@@ -161,10 +163,11 @@ def test_fixed_frequency_line_is_reported_unexplained(tmp_path_factory, tmp_path
 
 
 TWO_OPEN = pytest.mark.xfail(reason=(
-    "open since pitch_pattern is a rest-length staircase (lines at every k·f_z/c): with c = 5, a1 = 1.9e-4 m the "
-    "drive ripple (ratio 15.72, amplitude 0.00473 fitted, truth 0.00536) is judged against the base model first, "
-    "where the pattern's lines dominate the held-out runs (7.95 -> 7.72 dB, held-out BIC gain 4.8, needs > 10), and "
-    "is not added after pitch_pattern is (a1 +23 %)"), strict=False)
+    "open: pitch_pattern (c = 5) is added in round 1 (held-out BIC gain 157.9); the drive ripple, judged beside it "
+    "against the base model (held-out gain 6.4), is proposed again in round 2 against the model with the pattern, "
+    "fitted at K = 10 to 0.00423 (truth 0.00536; the descent converges there, steps 0.07, 0.035, 0.019 in z) and "
+    "falls just short on the 2 held-out runs: 5.82 -> 5.60 dB, held-out BIC gain 9.5, needs > 10; its 4 predicted "
+    "lines are all in the data, and it is reported as an unexplained sprocket-order line"), strict=False)
 
 
 @pytest.mark.slow
@@ -172,8 +175,21 @@ TWO_OPEN = pytest.mark.xfail(reason=(
 def test_two_effects_are_found_one_after_another(tmp_path_factory, tmp_path):
     fx = dataclasses.replace(RIPPLE, pitch_deviation_m=PITCH.pitch_deviation_m, pitch_cavities=PITCH.pitch_cavities)
     effects = {"drive_ripple", "pitch_pattern"}
-    doc = _close_loop(_dataset(tmp_path_factory, "two", effects, fx, FAST), tmp_path, effects, fx)
+    doc = _REPORTS["two"] = _close_loop(_dataset(tmp_path_factory, "two", effects, fx, FAST), tmp_path, effects, fx)
     assert {e["name"] for e in doc["effects"]} == effects
+
+
+@pytest.mark.slow
+def test_a_rejected_candidate_is_judged_again_against_the_extended_model(tmp_path_factory, tmp_path):
+    """On the two-effect data the ripple, judged in round 1 against the base model beside the pitch pattern,
+    is proposed again once the pattern is in: its last decision was made against the model with it."""
+    fx = dataclasses.replace(RIPPLE, pitch_deviation_m=PITCH.pitch_deviation_m, pitch_cavities=PITCH.pitch_cavities)
+    effects = {"drive_ripple", "pitch_pattern"}
+    doc = _REPORTS.get("two") or _close_loop(_dataset(tmp_path_factory, "two", effects, fx, FAST), tmp_path,
+                                             effects, fx)
+    decided = {e["name"]: e for e in doc["effects"] + doc["rejected"]}
+    assert "pitch_pattern" in {e["name"] for e in doc["effects"]}
+    assert decided["drive_ripple"]["judged_against"] == ["pitch_pattern"]
 
 
 MATERIAL_CASES = {
@@ -248,22 +264,22 @@ def test_state_of_other_settings_is_refused(tmp_path_factory, tmp_path):
 
 
 def test_faithful_fit_moves_the_effect_towards_the_truth(tmp_path_factory, tmp_path):
-    """The final stage refits the ripple amplitude with rail A's friction on the faithful model (K = 5, the
-    data's fidelity): from the K = 10 compromise (−26 % on these data) towards the value the data were made
+    """The final stage refits the impact coefficient with rail A's friction on the faithful model (K = 5, the
+    data's fidelity): from the K = 10 compromise (−34 % on these data) towards the value the data were made
     with, and the reduced model's value is reported beside it."""
-    effects, fx, runs = CASES["drive_ripple"]
-    doc = _REPORTS.get("drive_ripple") or _close_loop(_dataset(tmp_path_factory, "drive_ripple", effects, fx, runs),
-                                                        tmp_path, effects, fx)
+    effects, fx, runs = CASES["meshing_impact"]
+    doc = _REPORTS.get("meshing_impact") or _close_loop(
+        _dataset(tmp_path_factory, "meshing_impact", effects, fx, runs), tmp_path, effects, fx)
     e = doc["effects"][0]
-    truth = fx.ripple_amplitude
-    faithful, reduced = e["params"]["ripple_amplitude"], e["reduced_model_params"]["ripple_amplitude"]
-    assert abs(faithful - truth) < abs(reduced - truth)
-    assert e["pm_2sigma"]["ripple_amplitude"] > 1e-3 * truth  # a real uncertainty, not the LM's round-off
+    truth = fx.impact_N_s_per_m_s
+    faithful, reduced = e["params"]["impact_N_s_per_m_s"], e["reduced_model_params"]["impact_N_s_per_m_s"]
+    assert abs(faithful - truth) < 0.5 * abs(reduced - truth)
+    assert e["pm_2sigma"]["impact_N_s_per_m_s"] > 1e-3 * truth  # a real uncertainty, not the LM's round-off
     fit = doc["faithful_fit"]["A"]
-    assert fit["model"].startswith(f"K={K_DATA} ")
-    assert fit["unknowns"] == ["mu0", "G_s_per_m", "H_m_per_N", "ripple_amplitude"]
-    assert fit["reduced_minus_faithful"]["ripple_amplitude"] == pytest.approx(reduced - faithful, rel=1e-9)
-    assert doc["fitted"]["effect_params"]["ripple_amplitude"] == faithful
+    assert fit["moved"] and fit["model"].startswith(f"K={K_DATA} ")
+    assert fit["unknowns"] == ["mu0", "G_s_per_m", "H_m_per_N", "impact_N_s_per_m_s"]
+    assert fit["reduced_minus_faithful"]["impact_N_s_per_m_s"] == pytest.approx(reduced - faithful, rel=1e-9)
+    assert doc["fitted"]["effect_params"]["impact_N_s_per_m_s"] == faithful
 
 
 def test_report_says_when_the_faithful_fit_took_no_step():

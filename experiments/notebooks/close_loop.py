@@ -62,8 +62,9 @@ if QUICK or not (SHARED.exists() or "JAXCHAIN_DATASET" in os.environ):
     folder = Path(tempfile.mkdtemp()) / "virtual-rig"
     write_virtual_dataset(folder, pset, runs, duration_s=14.0, segment_links=10, seed=2,
                           effects=frozenset({"drive_ripple"}),
-                          effect_params=EffectParams(ripple_amplitude=0.01, ripple_ratio=17.25))
-    config = CloseLoopConfig(segment_links=10, run_in_s=5.0, fit_friction=False)
+                          effect_params=EffectParams(ripple_amplitude=0.0072, ripple_ratio=17.25))
+    # the quick size reports the analysis model's fit: the faithful refit (full chain) would take minutes
+    config = CloseLoopConfig(segment_links=10, run_in_s=5.0, fit_friction=False, faithful_fit=False)
 else:
     folder = Path(os.environ.get("JAXCHAIN_DATASET", SHARED))
     config = CloseLoopConfig()
