@@ -139,30 +139,65 @@ def welch_noise(samples: int, segment: int) -> tuple[float, float]:
     return welch_effective_segments(segments, window, segment // 2), bin_correlation_factor(window)
 
 
+def run_clustered_covariance(jacobian: np.ndarray, residuals: np.ndarray, runs: int, bins_per_run: int) -> np.ndarray:
+    """The sandwich (JᵀJ)⁻¹ (Σ_b J_bᵀ r_b r_bᵀ J_b) (JᵀJ)⁻¹ · B/(B − k) with the B runs as the independent units.
+
+    Cluster-robust covariance (Liang & Zeger 1986; Cameron & Miller 2015): the misfit of one run may be
+    correlated across all its bins — a model that places a resonance a percent off moves many bins
+    together — and only the runs are taken to be independent of each other. B/(B − k) is the
+    small-sample factor.
+
+    Args:
+        jacobian: (R, k) and residuals: (R,), whose first ``runs`` · ``bins_per_run`` rows are the runs'
+            residuals, run after run (rows after them, e.g. a prior's, enter the bread only).
+
+    Returns:
+        (k, k); zeros when there are no more runs than unknowns.
+    """
+    k = jacobian.shape[1]
+    if runs <= k:
+        return np.zeros((k, k))
+    bread = np.linalg.pinv(jacobian.T @ jacobian)
+    n = runs * bins_per_run
+    scores = np.einsum("brk,br->bk", jacobian[:n].reshape(runs, bins_per_run, k),
+                       residuals[:n].reshape(runs, bins_per_run))  # (B, k): J_bᵀ r_b
+    return bread @ (scores.T @ scores) @ bread * runs / (runs - k)
+
+
 def fit_std(jacobian: np.ndarray, residuals: np.ndarray, bins: int, correlation: float,
-            shift: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+            shift: np.ndarray | None = None, runs: int = 0,
+            bins_per_run: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
     """Standard deviation of θ (scaled unknowns) from the misfit, the bins' correlation and the model reduction.
 
     * The Gauss–Newton covariance s²(JᵀJ)⁻¹ with s² = RSS / (n_eff − k) over the n_eff = bins /
       ``correlation`` independent residuals (:func:`jaxchain.spectra.bin_correlation_factor`): the
       misfit left at the optimum, model error included, sets the scale, and correlated bins count once.
+    * ``runs`` > k: per unknown the larger of that and the run-clustered sandwich
+      (:func:`run_clustered_covariance`), which lets a run's misfit be correlated over all its bins
+      (the Gauss–Newton correlations kept).
     * ``shift``: the first-order parameter shift −(JᵀJ)⁻¹Jᵀ(r_finer − r) a finer model's residuals
       would cause, added in quadrature (the discrepancy left in the reporting model).
 
     Args:
-        jacobian: (R, k); residuals: (R,); bins: the residuals that carry weight (in band).
+        jacobian: (R, k); residuals: (R,); bins: the residuals that carry weight (in band);
+        runs, bins_per_run: the runs' blocks of rows (see :func:`run_clustered_covariance`).
 
     Returns:
-        (std (k,), covariance (k, k), {"s2", "n_eff", "gauss_newton_std", "reduction_shift"}).
+        (std (k,), covariance (k, k), {"s2", "n_eff", "gauss_newton_std", "run_clustered_std",
+        "reduction_shift"}).
     """
     k = jacobian.shape[1]
     n_eff = bins / correlation
     cov = gauss_newton_covariance(jacobian, float(residuals @ residuals), int(round(n_eff)))
     gn = np.sqrt(np.clip(np.diag(cov), 0, None))
+    clustered = np.sqrt(np.clip(np.diag(run_clustered_covariance(jacobian, residuals, runs, bins_per_run)), 0, None))
+    scale = np.maximum(gn, clustered) / np.where(gn > 0, gn, 1.0)
+    cov = cov * np.outer(scale, scale)
     total = cov if shift is None else cov + np.outer(shift, shift)
     std = np.sqrt(np.clip(np.diag(total), 0, None))
     return std, total, {"s2": float(residuals @ residuals) / max(n_eff - k, 1), "n_eff": n_eff,
-                        "gauss_newton_std": gn, "reduction_shift": None if shift is None else np.asarray(shift)}
+                        "gauss_newton_std": gn, "run_clustered_std": clustered,
+                        "reduction_shift": None if shift is None else np.asarray(shift)}
 
 
 def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray) -> np.ndarray:
@@ -358,7 +393,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     r_finer = np.concatenate([r_finer, fd.residuals[r_finer.size:]])  # the prior's entries do not change
     shift = parameter_shift(fd.jacobian, fd.residuals, r_finer)
     short = remaining_step(fd.jacobian, fd.residuals)
-    std_z, _, parts = fit_std(fd.jacobian, fd.residuals, bins, corr, shift)
+    std_z, _, parts = fit_std(fd.jacobian, fd.residuals, bins, corr, shift, runs=len(d.runs),
+                              bins_per_run=d.weights.shape[1])
     std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
     all_fine = fine if len(data.runs) == len(fit_data.runs) else RailSimulator(fine_model, data, spec, theta_range,
                                                                                dt_s=fine.dt_s, float64=True)
@@ -393,6 +429,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                           "bin_correlation_factor": corr, "effective_segments": s_eff,
                           "gauss_newton": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"),
                                                    map(float, parts["gauss_newton_std"] * scale))),
+                          "run_clustered": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"),
+                                                    map(float, parts["run_clustered_std"] * scale))),
                           "finer_step_shift": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, shift * scale))),
                           "remaining_step": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, short * scale)))},
             "record_noise_dB": float(noise_db)}

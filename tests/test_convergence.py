@@ -12,6 +12,7 @@ from fitting.fidelity import (
     fit_std,
     parameter_shift,
     remaining_step,
+    run_clustered_covariance,
     statistics_std,
 )
 from jaxchain import FrictionParams, build_model, load_params, load_rig
@@ -83,6 +84,28 @@ def test_broyden_descent_reaches_the_least_squares_optimum_of_a_linear_problem()
     assert out.cost == pytest.approx(np.sum(res(out.z[None]) ** 2))
     assert out.cost < optimum * 1.001 and np.sum(y**2) > 100 * optimum  # reached it, and there was a way to go
     np.testing.assert_allclose(out.z, best, atol=0.02)
+
+
+def test_run_clustered_std_against_the_sandwich_and_for_misfit_shared_by_a_run():
+    """The clustered sandwich against its textbook sum over runs; a misfit shared by all bins of a run
+    (a run-level offset along J) widens the std beyond Gauss–Newton's, independent noise does not."""
+    rng = np.random.default_rng(5)
+    runs, bins, k = 8, 50, 2
+    J = rng.normal(size=(runs * bins, k))
+    r = rng.normal(scale=0.5, size=runs * bins)
+    bread = np.linalg.inv(J.T @ J)
+    meat = sum(np.outer(J[b * bins:(b + 1) * bins].T @ r[b * bins:(b + 1) * bins],
+                        J[b * bins:(b + 1) * bins].T @ r[b * bins:(b + 1) * bins]) for b in range(runs))
+    np.testing.assert_allclose(run_clustered_covariance(J, r, runs, bins), bread @ meat @ bread * runs / (runs - k),
+                               rtol=1e-9)
+    assert not run_clustered_covariance(J, r, k, runs * bins // k).any()  # no more runs than unknowns: none
+    std_iid, _, parts = fit_std(J, r, runs * bins, 1.0, runs=runs, bins_per_run=bins)
+    np.testing.assert_allclose(std_iid, np.maximum(parts["gauss_newton_std"], parts["run_clustered_std"]))
+    # each run's residuals shifted along its own J direction: the runs disagree about θ by ±0.3
+    shared = r + np.concatenate([J[b * bins:(b + 1) * bins] @ rng.normal(scale=0.3, size=k) for b in range(runs)])
+    std_shared, _, parts = fit_std(J, shared, runs * bins, 1.0, runs=runs, bins_per_run=bins)
+    assert np.all(parts["run_clustered_std"] > 2 * parts["gauss_newton_std"])
+    np.testing.assert_allclose(std_shared, parts["run_clustered_std"])
 
 
 def test_std_parts_against_the_textbook_formulas():
