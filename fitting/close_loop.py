@@ -331,6 +331,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                 coarse |= {f"{d['frequency_hz']:.2f}": d for d in dropped}
                 slow |= _low_speed_excess(data[rail], evals[rail][0])
                 harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
+            state["fixed_lines"] = fixed_line_bins(groups)  # the latest model's: the faithful refit masks them
             runs = {r.run_id: r for r in dataset.runs}
             resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
             found = candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db, resolution)
@@ -379,10 +380,17 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         t0 = time.perf_counter()
         saved = state.get("faithful")
         if saved is None:
-            saved = faithful_refit(model, faithful.model, data, steady, current, fitted_effect_names(decisions),
+            # fitted without the lines fixed in Hz, as the candidates were: no catalog effect explains them, and
+            # left in they pull the friction (on rig-twofold the 43 Hz line and its sidebands)
+            fixed = [tuple(x) for x in state.get("fixed_lines") or []]
+            masked = {r: without_lines(data[r], fixed) for r in rails}
+            saved = faithful_refit(model, faithful.model, masked, steady, current, fitted_effect_names(decisions),
                                    iterations=cfg.faithful_iterations, fit_speed_from_m_s=cfg.fit_speed_from_m_s,
                                    state_dir=state_dir, fingerprint=options, restart=restart, progress=progress,
                                    log=log).to_json()
+            for r, info in saved["info"].items():
+                ids = {run.run_id for run in data[r].runs}
+                info["masked_fixed_lines"] = [[run, f] for run, f in fixed if run in ids]
             state["faithful"] = saved
             timings["faithful_fit_s"] = time.perf_counter() - t0
             state["timings"] = timings

@@ -160,6 +160,10 @@ def test_fixed_frequency_line_is_reported_unexplained(tmp_path_factory, tmp_path
     for e in fitted_and_rejected:
         absent = [x for x in e["predicted_lines"] if not x["present"]]
         assert absent or not e["held_out_runs"]["bic_gain"] > CFG.selection.min_bic_gain, e["evidence"]
+    # the faithful refit of the friction leaves the fixed line out, as the candidates' fits did
+    masked = doc["faithful_fit"]["A"]["masked_fixed_lines"]
+    assert any(abs(f - 37.0) < 0.25 for _, f in masked)
+    assert {run for run, f in masked if abs(f - 37.0) < 0.25} == set(line["runs"])
 
 
 TWO_OPEN = pytest.mark.xfail(reason=(
