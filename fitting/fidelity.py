@@ -179,8 +179,9 @@ def fit_std(jacobian: np.ndarray, residuals: np.ndarray, bins: int, correlation:
       would cause, added in quadrature (the discrepancy left in the reporting model).
 
     Args:
-        jacobian: (R, k); residuals: (R,); bins: the residuals that carry weight (in band);
-        runs, bins_per_run: the runs' blocks of rows (see :func:`run_clustered_covariance`).
+        jacobian: (R, k); residuals: (R,); bins: the residuals that carry weight (in band).
+        runs: the number of runs' blocks of rows (see :func:`run_clustered_covariance`).
+        bins_per_run: the rows of each block.
 
     Returns:
         (std (k,), covariance (k, k), {"s2", "n_eff", "gauss_newton_std", "run_clustered_std",
