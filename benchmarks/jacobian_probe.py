@@ -21,22 +21,15 @@ import numpy as np
 
 from fitting.close_loop_candidates import RunModel
 from fitting.close_loop_result import load_truth
-from fitting.friction import RailSimulator, prepare_rail, scaled_residuals
-from fitting.spectra import spectral_residuals
+from fitting.friction import RailSimulator, prepare_rail, scaled_residuals, scaled_spectral_residuals
 from jaxchain.rig import load_dataset
 from jaxchain.simulate import cached_model
 
 
 def forward_jacobian(sim: RailSimulator) -> callable:
     """z (k,) → ∂r/∂z (R, k) by ``jax.jacfwd`` (k tangents along the scan), in the simulator's precision."""
-    d, scale = sim.data, sim.spec.scale
     dtype, context = sim.precision()
-
-    def resid(z):
-        psd = sim.psd((z * scale)[None])
-        return spectral_residuals(psd, d.db[None], d.noise[None, :, None], d.weights[None]).reshape(-1)
-
-    jac = jax.jit(jax.jacfwd(resid))
+    jac = jax.jit(jax.jacfwd(lambda z: scaled_spectral_residuals(sim, z[None])[0]))
 
     def on_host(z):
         with context:
@@ -75,7 +68,8 @@ def main(argv=None) -> None:
     runs, bins = len(data.runs), -1
     forward = forward_jacobian(sim)(z).reshape(runs, bins, len(names))
     print(f"{ds.path.name} rail {args.rail}, K = {args.segment_links}, dt = {sim.dt_s:.3g} s, "
-          f"{'float64' if args.float64 else 'float32'}; unknowns {names} (effects in the model: {sorted(fx) or '–'})")
+          f"{'float64' if args.float64 else 'float32'}; unknowns {names} "
+          f"(effect parameters among them: {sorted(fx) or '–'})")
     secants = {}
     for h in args.steps:
         _, jac = scaled_residuals(sim, step=h)

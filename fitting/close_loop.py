@@ -331,7 +331,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                 coarse |= {f"{d['frequency_hz']:.2f}": d for d in dropped}
                 slow |= _low_speed_excess(data[rail], evals[rail][0])
                 harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
-            state["fixed_lines"] = fixed_line_bins(groups)  # the latest model's: the faithful refit masks them
+            # the latest model's fixed lines: this round's candidates and the faithful refit are fitted without them
+            fixed_lines = state["fixed_lines"] = fixed_line_bins(groups)
             runs = {r.run_id: r for r in dataset.runs}
             resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
             found = candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db, resolution)
@@ -340,7 +341,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                 break
             rnd = {"first": len(decisions),
                    "candidates": [candidate_json(c) for c in cands[:cfg.candidates_per_round]],
-                   "fixed_lines": fixed_line_bins(groups)}
+                   "fixed_lines": fixed_lines}
             state["round"] = rnd
         judged = {r: without_lines(data[r], [tuple(x) for x in rnd.get("fixed_lines", [])]) for r in steady}
         for cand in map(candidate_from_json, rnd["candidates"]):
@@ -447,10 +448,6 @@ def _faithful_model(dataset: Dataset, model: ChainModel, cfg: CloseLoopConfig) -
     if dataset.rig.links // cfg.faithful_segment_links <= model.segments:
         return None
     return cached_model(dataset.rig, cfg.faithful_segment_links)
-
-
-
-
 
 
 def _per_run_table(dataset: Dataset, data: dict[str, RailRuns], before: dict, after: dict, steady: list[str],

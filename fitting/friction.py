@@ -307,6 +307,14 @@ secant over ±0.1 — 2k perturbed points of every candidate, simulated in one b
 """
 
 
+def scaled_spectral_residuals(sim: RailSimulator, z):
+    """Traceable: the weighted dB spectral residuals (C, runs × bins) of ``sim``'s runs at the scaled unknowns
+    z = θ/scale (C, k)."""
+    d = sim.data
+    psd = sim.psd(z * sim.spec.scale)
+    return spectral_residuals(psd, d.db[None], d.noise[None, :, None], d.weights[None]).reshape(z.shape[0], -1)
+
+
 def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight: float = 0.0,
                      step: float = JACOBIAN_STEP):
     """(residuals, Jacobian) of the scaled unknowns z = θ/scale, host functions in float64 NumPy.
@@ -316,13 +324,12 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
     with ``step`` (:data:`JACOBIAN_STEP`) in every unknown, the 2k·C points in one simulation,
     non-finite entries 0.
     """
-    d, scale = sim.data, sim.spec.scale
+    scale = sim.spec.scale
     k = len(scale)
     prior_z = None if prior is None or prior_weight <= 0 else jnp.asarray(prior / scale)
 
     def resid(z):  # (C, k) → (C, R)
-        psd = sim.psd(z * scale)
-        r = spectral_residuals(psd, d.db[None], d.noise[None, :, None], d.weights[None]).reshape(z.shape[0], -1)
+        r = scaled_spectral_residuals(sim, z)
         if prior_z is not None:
             r = jnp.concatenate([r, math.sqrt(prior_weight) * (z - prior_z[None])], axis=1)
         return r
