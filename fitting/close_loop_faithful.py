@@ -1,8 +1,9 @@
 """The close loop's last stage: the reported parameters at the faithful model, not the reduced one's compromise.
 
 Selection runs on the reduced model (it finds the basin and judges candidates). Fitted there, an
-effect's amplitude takes up the reduction's error: on rig-example K = 4 fits a drive ripple of 0.0030
-to data made with 0.006, and rail B's G comes out −27 % (issue 13). So after selection each rail is
+effect's amplitude takes up the reduction's error: on rig-example K = 4 fits a drive ripple of 0.00518
+to data made with 0.006, and rail B's G comes out −27 %; on a virtual rig an impact coefficient −34 %
+(issue 13). So after selection each rail is
 refitted on the faithful model (``faithful_segment_links``, the full chain by default) at the step
 :func:`fitting.fidelity.converged_step` picks, from the reduced model's values:
 
@@ -15,9 +16,10 @@ refitted on the faithful model (``faithful_segment_links``, the full chain by de
   (:func:`fitting.fidelity.fine_stick_slip_fit`).
 
 The std of each parameter is that of the fine fit: Gauss–Newton on the misfit with the Welch bins'
-correlation, the shift a half step would cause and the step the descent stopped short of
-(:func:`fitting.fidelity.fit_std`). The reduced-minus-faithful difference is reported beside it.
-Each rail's progress is saved in its own :class:`jaxchain.resume.ResumeState`.
+correlation (or, where larger, the run-clustered sandwich), the shift a half step would cause and the
+step the descent stopped short of (:func:`fitting.fidelity.fit_std`). The reduced-minus-faithful
+difference is reported beside it. Each rail's progress is saved in its own
+:class:`jaxchain.resume.ResumeState`.
 """
 
 from __future__ import annotations
