@@ -119,7 +119,7 @@ class CloseLoopConfig:
     faithful_fit: bool = True
     """After selection, refit every rail's friction with the accepted effects' parameters on the faithful
     model (:mod:`fitting.close_loop_faithful`): the reported ``fitted`` are its values."""
-    faithful_iterations: int = 3
+    faithful_iterations: int = 6
     """Broyden iterations of the faithful fit after its one central-difference Jacobian."""
 
 
@@ -388,7 +388,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             saved = faithful_refit(model, faithful.model, masked, steady, current, fitted_effect_names(decisions),
                                    iterations=cfg.faithful_iterations, fit_speed_from_m_s=cfg.fit_speed_from_m_s,
                                    state_dir=state_dir, fingerprint=options, restart=restart, progress=progress,
-                                   log=log).to_json()
+                                   coarse_refit=bool(fitted_effect_names(decisions) or fixed), log=log).to_json()
             for r, info in saved["info"].items():
                 ids = {run.run_id for run in data[r].runs}
                 info["masked_fixed_lines"] = [[run, f] for run, f in fixed if run in ids]

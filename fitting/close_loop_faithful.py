@@ -36,7 +36,12 @@ from jaxchain.resume import Fingerprint, ResumeState
 
 from .close_loop_candidates import RunModel
 from .fidelity import FineResult, fine_gradient_fit, fine_stick_slip_fit
-from .friction import FRICTION_NAMES, RailRuns, RailSimulator
+from .friction import FRICTION_NAMES, RailRuns, RailSimulator, descend, start_grid
+
+COARSE_REFIT_STARTS = 3
+"""Points per friction unknown (μ0, G) of the coarse re-descent's start grid (:func:`fitting.friction.start_grid`)."""
+COARSE_REFIT_ITERATIONS = 5
+"""Levenberg–Marquardt iterations of the coarse re-descent."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +89,7 @@ def effect_rail(data: dict[str, RailRuns], steady: list[str], fit_speed_from_m_s
 
 def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRuns], steady: list[str],
                    current: RunModel, effect_names: tuple[str, ...], *, iterations: int, fit_speed_from_m_s: float,
-                   state_dir: Path | None, fingerprint: dict, restart: bool, progress: bool,
+                   state_dir: Path | None, fingerprint: dict, restart: bool, progress: bool, coarse_refit: bool = False,
                    log=print) -> FaithfulFit:
     """Refit every rail on the faithful model ``fine`` from ``current`` (the reduced model's fit).
 
@@ -93,6 +98,11 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
         iterations: Broyden iterations after the first Jacobian.
         state_dir: where each rail's progress is saved (``.close_loop_faithful_<rail>_state.json``).
         fingerprint: the close loop's options, part of each state's fingerprint.
+        coarse_refit: on a steady rail, first descend again on the reduced model, from a start grid around
+            its values, with the accepted effects in and ``data`` as given (the fixed lines out): the
+            friction of phase 2 was fitted before either was known (on rig-twofold μ0 +28 %, G −80 %,
+            too far for a few faithful iterations). The faithful model then starts from the better
+            (by its own cost) of that and the reduced model's values.
     """
     lead = effect_rail(data, steady, fit_speed_from_m_s)
     order = ([lead] if lead else []) + [r for r in sorted(data) if r != lead]
@@ -104,7 +114,8 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
                             Fingerprint.of("close-loop faithful", options=fingerprint | {
                                 "rail": rail, "names": list(names), "start": theta_c.tolist(),
                                 "effects": sorted(model.effects), "effect_params": field_floats(model.effect_params),
-                                "fine_segments": fine.segments, "iterations": iterations}), restart=restart)
+                                "fine_segments": fine.segments, "iterations": iterations,
+                                "coarse_refit": coarse_refit}), restart=restart)
         spec = model.spec(rail, names)
         theta_range = np.stack([theta_c * 1.6, theta_c * 0.5])
         d = data[rail]
@@ -114,7 +125,7 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
         done = state.get("result")  # a rail finished before an interruption
         if done is None:
             res, runs = _fit_rail(coarse, fine, d, spec, theta_c, theta_range, rail in steady, iterations,
-                                  fit_speed_from_m_s, state, progress)
+                                  fit_speed_from_m_s, state, progress, coarse_refit)
             done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(),
                     "info": _rail_info(rail, names, theta_c, res, kind, runs)}
             state["result"] = done
@@ -128,11 +139,21 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
 
 
 def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: bool, iterations: int,
-              fit_speed_from_m_s: float, state: ResumeState, progress: bool) -> tuple[FineResult, list[str]]:
+              fit_speed_from_m_s: float, state: ResumeState, progress: bool,
+              coarse_refit: bool) -> tuple[FineResult, list[str]]:
     """One rail's fine fit (gradient on a steady rail, the corrected grid on a stick–slip one) and its runs."""
     if steady:
         fit_data = d.gradient_fit_runs(fit_speed_from_m_s)
-        res = fine_gradient_fit(RailSimulator(coarse, fit_data, spec, theta_range), fine, d, fit_data, theta_c,
+        candidates = theta_c[None]
+        if coarse_refit:
+            grid = start_grid(theta_c[:3], COARSE_REFIT_STARTS)
+            starts = np.concatenate([theta_c[None], np.hstack([grid, np.tile(theta_c[3:], (len(grid), 1))])])
+            theta_range = np.concatenate([theta_range, starts * 1.6, starts * 0.5])
+            again = descend(RailSimulator(coarse, fit_data, spec, theta_range), starts,
+                            iterations=COARSE_REFIT_ITERATIONS, state=state, key="coarse_refit", progress=progress,
+                            label=f"refit rail {d.rail} · coarse K={coarse.segment_links} with the effects")
+            candidates = np.stack([again.theta, theta_c])
+        res = fine_gradient_fit(RailSimulator(coarse, fit_data, spec, theta_range), fine, d, fit_data, candidates,
                                 theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
                                 state=state, progress=progress)
         return res, [r.run_id for r in fit_data.runs]
