@@ -371,7 +371,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     from .spectra import SEGMENT_S, spectral_residuals
 
     spec = coarse_sim.spec
-    scale = spec.scale
+    scale, names = spec.scale, spec.names
     candidates = np.atleast_2d(np.asarray(candidates, float))
     theta_c = candidates[0]
     conv = converged_step(fine_model, fit_data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2,
@@ -421,19 +421,17 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
             "fine_iterations": fd.iterations, "fine_jacobians": fd.jacobians, "fine_cost": fd.cost,
-            "fine_start": {"candidates": [dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, c * scale)))
+            "fine_start": {"candidates": [dict(zip(names, map(float, c * scale)))
                                           for c in np.asarray(chosen["candidates"])],
                            "fine_costs": chosen["costs"], "chosen": chosen["best"]},
-            "coarse": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c))),
-            "coarse_minus_fine": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, theta_c - theta))),
+            "coarse": dict(zip(names, map(float, theta_c))),
+            "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
             "std_parts": {"residual_variance_per_dof": parts["s2"], "effective_bins": parts["n_eff"],
                           "bin_correlation_factor": corr, "effective_segments": s_eff,
-                          "gauss_newton": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"),
-                                                   map(float, parts["gauss_newton_std"] * scale))),
-                          "run_clustered": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"),
-                                                    map(float, parts["run_clustered_std"] * scale))),
-                          "finer_step_shift": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, shift * scale))),
-                          "remaining_step": dict(zip(("mu0", "G_s_per_m", "H_m_per_N"), map(float, short * scale)))},
+                          "gauss_newton": dict(zip(names, map(float, parts["gauss_newton_std"] * scale))),
+                          "run_clustered": dict(zip(names, map(float, parts["run_clustered_std"] * scale))),
+                          "finer_step_shift": dict(zip(names, map(float, shift * scale))),
+                          "remaining_step": dict(zip(names, map(float, short * scale)))},
             "record_noise_dB": float(noise_db)}
     return FineResult(theta, std_z * scale, psd, info, table)
 
@@ -478,7 +476,7 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
                 rows[_label(m, sim.dt_s)] = sim.spectra(theta[None])[0]
         table = fidelity_table(data.rail, [r.run_id for r in data.runs], data.frequency_Hz, data.noise, data.psd,
                                reporting, rows, float("nan"))
-    names = ("mu0", "G_s_per_m", "H_m_per_N")
+    names = spec.names
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
             "coarse": dict(zip(names, map(float, theta_c))),

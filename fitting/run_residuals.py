@@ -22,8 +22,8 @@ of the meshing frequency goes first, then the sprocket, and a fixed
 frequency last. Three runs guard against the coincidences that
 intermodulation lines produce between two runs.
 
-A line's **companions** — its harmonics m·f and its sidebands f ± k·f_z and
-f ± k·f_s (f_s = f_z/z the sprocket rotation) in each run — belong to it
+A line's **companions** — its harmonics m·f and its sidebands f ± k·f_z,
+2·f ± k·f_z and f ± k·f_s (f_s = f_z/z the sprocket rotation) in each run — belong to it
 (:func:`attach_companions`): they are reported with it and never become
 separate candidates. A sideband group of a fixed line can look order-locked
 at two speeds (37 Hz − f_z at f_z = 8.99 and 6.59 Hz sits at sprocket order
@@ -214,16 +214,23 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
 HARMONICS = (2, 3, 4)
 """Multiples m of a line's frequency that are its harmonics."""
 
-SIDEBAND_ORDERS = (1, 2, 3)
-"""Multiples k of f_z and of f_s at which a line's sidebands f ± k·f_z, f ± k·f_s sit."""
+MESHING_SIDEBAND_ORDERS = (1, 2, 3, 4)
+"""Multiples k of f_z at which the sidebands m·f ± k·f_z of a line and of its second harmonic sit: the
+polygon effect modulates whatever the sprocket carries with every meshing harmonic (on rig-twofold
+the 43 Hz line's 2·f − 1·f_z and f + 4·f_z stand 17 dB above the model)."""
+
+SPROCKET_SIDEBAND_ORDERS = (1, 2, 3)
+"""Multiples k of f_s at which a line's sidebands f ± k·f_s sit."""
 
 
 def _relations(f: float, base: dict[str, float]) -> list[tuple[str, float]]:
-    """(name, frequency) of a line's companions in one run: m·f, then f ± k·f_z, then f ± k·f_s."""
+    """(name, frequency) of a line's companions in one run: m·f, then f ± k·f_z, 2·f ± k·f_z, f ± k·f_s."""
     out = [(f"{m}·f", m * f) for m in HARMONICS]
-    for sym, fam in (("f_z", "meshing"), ("f_s", "sprocket")):
-        out += [(f"f {sign} {k}·{sym}", f + s * k * base[fam]) for k in SIDEBAND_ORDERS
-                for sign, s in (("−", -1), ("+", 1))]
+    sidebands = [("f", 1, "f_z", "meshing", k) for k in MESHING_SIDEBAND_ORDERS]
+    sidebands += [("2·f", 2, "f_z", "meshing", k) for k in MESHING_SIDEBAND_ORDERS]
+    sidebands += [("f", 1, "f_s", "sprocket", k) for k in SPROCKET_SIDEBAND_ORDERS]
+    for carrier, m, sym, fam, k in sidebands:
+        out += [(f"{carrier} {sign} {k}·{sym}", m * f + s * k * base[fam]) for sign, s in (("−", -1), ("+", 1))]
     return out
 
 
@@ -242,26 +249,31 @@ def attach_companions(groups: list[LineGroup], runs: dict[str, Run], rig: Rig, r
     """The groups that are no other's harmonic or sideband, each with its companions attached.
 
     Groups are taken strongest first (strength × runs). A group is a companion of an earlier
-    (parent) group when every one of its lines sits, in its own run, at the same relation to the
-    parent (:func:`_relations`: m·f, f ± k·f_z or f ± k·f_s, one m or ±k for all its lines), within
-    max(1.5 bins, 1 %).
+    (parent) group when every one of its lines sits, in its own run, at a relation to the parent
+    (:func:`_relations`: m·f, m·f ± k·f_z or f ± k·f_s) within max(1.5 bins, 1 %). The relation is
+    named once where it is the same in every run, else "r₁ / r₂ …" run by run: a group the line
+    tracker formed out of different sidebands at different speeds (on rig-twofold f + 1·f_z at
+    0.22 m/s and 2·f − 2·f_z at 0.30 m/s, which happen to share a meshing order) is still the
+    parent's, not a line of its own.
     """
     base = {rid: base_frequencies(run, rig) for rid, run in runs.items()}
     parents: list[LineGroup] = []
 
     def relation(parent: LineGroup, g: LineGroup) -> str | None:
-        names: set[str] | None = None
+        per_line = []
         for line in g.lines:
             f = _frequency_in(parent, line.run_id, base)
             if f is None:
                 return None
-            hit = {name for name, target in _relations(f, base[line.run_id])
-                   if abs(line.frequency_hz - target) <= max(1.5 * resolution_hz, 0.01 * target)}
-            names = hit if names is None else names & hit
+            names = [name for name, target in _relations(f, base[line.run_id])
+                     if abs(line.frequency_hz - target) <= max(1.5 * resolution_hz, 0.01 * target)]
             if not names:
                 return None
-        order = [name for name, _ in _relations(1.0, base[g.lines[0].run_id])]
-        return min(names, key=order.index) if names else None
+            per_line.append(names)
+        common = [name for name in per_line[0] if all(name in names for names in per_line)]
+        if common:
+            return common[0]
+        return " / ".join(dict.fromkeys(names[0] for names in per_line))
 
     for g in sorted(groups, key=lambda g: -g.strength_db * len(g.lines)):
         for i, p in enumerate(parents):

@@ -107,6 +107,35 @@ def test_the_bic_penalty_counts_held_parameters():
     assert bic(rss0, n, 0) - bic(rss1, n, 2) < 10
 
 
+def test_a_group_of_different_sidebands_at_different_speeds_belongs_to_its_line():
+    """rig-twofold's false lines: the tracker groups 43 Hz + f_z (0.22 m/s) with 2·43 Hz − 2·f_z (0.30 m/s),
+    and 2·43 Hz − f_z (0.22 m/s) with 43 Hz + 4·f_z (0.30 m/s). Each line is a sideband of the fixed line in
+    its own run, so both groups are its companions; a group with one line at no relation is not."""
+    from fitting.run_residuals import LineGroup, ResidualLine, attach_companions, base_frequencies
+    from jaxchain.rig import load_rig
+
+    rig = load_rig()
+    runs = {r.run_id: r for r in (Run(run_id(v, m, "A", z), v, m, "A", z) for v, m, z in
+                                  ((0.22, 50.0, 12), (0.22, 50.0, 8), (0.22, 10.0, 12), (0.30, 50.0, 12),
+                                   (0.15, 10.0, 12)))}
+    fz = {rid: base_frequencies(r, rig)["meshing"] for rid, r in runs.items()}
+    slow, fast = [rid for rid in runs if rid.startswith("v0.22")], "v0.30_m50_A_z12"
+    f0, res = 43.0, 100.0 / 409
+
+    def group(freqs: dict[str, float], kind="fixed") -> LineGroup:
+        lines = tuple(ResidualLine(rid, f, 15.0, 20.0) for rid, f in freqs.items())
+        return LineGroup(kind, None, None, None, float(np.median(list(freqs.values()))), 15.0, lines)
+
+    fixed = group({rid: f0 for rid in runs})
+    upper = group({**{rid: f0 + fz[rid] for rid in slow}, fast: 2 * f0 - 2 * fz[fast]})
+    second = group({**{rid: 2 * f0 - fz[rid] for rid in slow}, fast: f0 + 4 * fz[fast]})
+    stray = group({**{rid: 2 * f0 - fz[rid] for rid in slow}, "v0.15_m10_A_z12": f0 + 7.7})  # at no relation
+    parents = attach_companions([fixed, upper, second, stray], runs, rig, res)
+    assert [p.lines for p in parents] == [fixed.lines, stray.lines]
+    rel = {g.lines: r for r, g in parents[0].companions}
+    assert rel == {upper.lines: "f + 1·f_z / 2·f − 2·f_z", second.lines: "2·f − 1·f_z / f + 4·f_z"}
+
+
 def test_sidebands_and_harmonics_belong_to_their_line():
     """The issue's case on a synthetic line list: a fixed 37 Hz line in every run, its lower meshing
     sideband 37 − f_z in three runs at two speeds (which on its own groups as a sprocket order), its
