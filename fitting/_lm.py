@@ -234,6 +234,32 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
     return HostDescent(theta[pick], float(cost[pick]), jac[pick], np.asarray(saved["start_costs"]), iteration)
 
 
+def central_differences(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, step: np.ndarray,
+                        centre: bool = False):
+    """Central-difference Jacobian of a batched host function, every point in one call of ``f``.
+
+    Args:
+        f: (N, k) → (N, R).
+        x: the points, (C, k).
+        step: (k,) half-width of each difference; 0 holds the entry (its column is 0).
+        centre: also evaluate ``f`` at ``x`` itself, in the same call.
+
+    Returns:
+        J (C, R, k), non-finite entries 0; with ``centre`` the pair (f(x) (C, R), J).
+    """
+    x = np.atleast_2d(np.asarray(x, float))
+    step = np.broadcast_to(np.asarray(step, float), x.shape[1:])
+    on = np.flatnonzero(step > 0)
+    moves = np.concatenate([np.diag(step)[on], -np.diag(step)[on]])  # (2a, k)
+    points = (x[:, None, :] + moves[None]).reshape(-1, x.shape[1])
+    values = np.asarray(f(np.concatenate([x, points]) if centre else points), float)
+    at_x, values = (values[: len(x)], values[len(x):]) if centre else (None, values)
+    r = values.reshape(len(x), 2, on.size, -1)
+    jac = np.zeros((len(x), r.shape[-1], x.shape[1]))
+    jac[:, :, on] = np.nan_to_num(np.moveaxis((r[:, 0] - r[:, 1]) / (2 * step[on][None, :, None]), 1, 2))
+    return (at_x, jac) if centre else jac
+
+
 def gauss_newton_covariance(jacobian: np.ndarray, rss: float, n_obs: int, active: np.ndarray | None = None):
     """σ²·(JᵀJ)⁺ on the active entries of θ (0 elsewhere), σ² = RSS/(n_obs − k_active).
 

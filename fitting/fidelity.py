@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 from jaxchain.resume import ResumeState
 from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
 
-from ._lm import SPECTRAL, damped_step, gauss_newton_covariance
+from ._lm import SPECTRAL, central_differences, damped_step, gauss_newton_covariance
 from .spectra import level_db
 
 FIDELITY_BANDS = ((0.5, 20.0), (20.0, 50.0), (50.0, 100.0))
@@ -209,16 +209,15 @@ def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray)
     (n − k) at θ — a chaotic record's realisation noise and what the model misses, both — and
     s²(SᵀS)⁻¹, as for the gradient rails; 0 for the held unknowns, (k,).
     """
-    on = np.flatnonzero(np.asarray(step) > 0)
-    cand = [theta] + [theta + sign * step[i] * np.eye(len(theta))[i] for i in on for sign in (1, -1)]
-    stats = sim.statistics_db(np.asarray(sim.psd(jnp.asarray(np.stack(cand), jnp.float32))))
-    flat = stats.reshape(len(cand), -1)
-    S = np.stack([(flat[1 + 2 * j] - flat[2 + 2 * j]) / (2 * step[i]) for j, i in enumerate(on)], axis=1)
-    r = flat[0] - np.asarray(target).reshape(-1)
-    cov = gauss_newton_covariance(S, float(r @ r), r.size)
-    out = np.zeros(len(theta))
-    out[on] = np.sqrt(np.clip(np.diag(cov), 0, None))
-    return out
+    def statistics(points):  # (N, k) → (N, B·bands)
+        stats = sim.statistics_db(np.asarray(sim.psd(jnp.asarray(points, jnp.float32))))
+        return stats.reshape(len(points), -1)
+
+    at, S = central_differences(statistics, theta, step, centre=True)
+    r = at[0] - np.asarray(target).reshape(-1)
+    active = np.asarray(step) > 0
+    cov = gauss_newton_covariance(S[0], float(r @ r), r.size, active)
+    return np.sqrt(np.clip(np.diag(cov), 0, None))
 
 
 def remaining_step(jacobian: np.ndarray, residuals: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ from jaxchain.rig import Dataset, Run
 from jaxchain.simulate import choose_time_step
 from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records, time_step
 
-from ._lm import SPECTRAL, gauss_newton_covariance, lm_host
+from ._lm import SPECTRAL, central_differences, gauss_newton_covariance, lm_host
 from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
 
 PARAMETER_SCALE = {"mu0": 0.02, "G_s_per_m": 0.1, "H_m_per_N": 1e-4} | EFFECT_SCALE
@@ -341,13 +341,7 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
         with context:
             return np.asarray(resid_j(jnp.asarray(z, dtype)), float)
 
-    def jacobian(z):
-        z = np.atleast_2d(np.asarray(z, float))
-        moves = step * np.concatenate([np.eye(k), -np.eye(k)])  # (2k, k)
-        r = residuals((z[:, None, :] + moves[None]).reshape(-1, k)).reshape(z.shape[0], 2, k, -1)
-        return np.nan_to_num(np.moveaxis((r[:, 0] - r[:, 1]) / (2 * step), 1, 2))  # (C, R, k)
-
-    return residuals, jacobian
+    return residuals, lambda z: central_differences(residuals, z, np.full(k, step))
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,

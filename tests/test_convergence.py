@@ -121,6 +121,26 @@ def test_std_parts_against_the_textbook_formulas():
     np.testing.assert_allclose(std2, np.sqrt(std**2 + shift**2))
 
 
+def test_central_differences_are_exact_on_a_quadratic_and_hold_zero_steps():
+    """Central differences of a quadratic are its derivative exactly, whatever the step; every point in one call."""
+    from fitting._lm import central_differences
+
+    a = np.array([[1.0, -2.0, 0.5], [0.3, 0.0, 4.0]])  # f_r(x) = Σ_j a_rj x_j² + x_0 x_1
+    calls = []
+
+    def f(x):
+        calls.append(len(x))
+        return (x**2) @ a.T + (x[:, 0] * x[:, 1])[:, None]
+
+    x = np.array([[0.2, -1.0, 3.0], [1.5, 0.4, -0.7]])
+    at, jac = central_differences(f, x, np.array([0.3, 0.01, 0.0]), centre=True)
+    exact = 2 * a[None] * x[:, None, :] + np.stack([x[:, 1], x[:, 0], 0 * x[:, 0]], axis=1)[:, None, :]
+    exact[:, :, 2] = 0.0  # held
+    np.testing.assert_allclose(jac, exact, atol=1e-12)
+    np.testing.assert_allclose(at, f(x))
+    assert calls[0] == 2 + 2 * 2 * 2  # the centres and ±step in the two moved entries, in one call
+
+
 def test_statistics_std_of_a_linear_statistics_model_is_the_least_squares_one():
     rng = np.random.default_rng(4)
     S, noise = rng.normal(size=(12, 2)), rng.normal(scale=0.3, size=12)
