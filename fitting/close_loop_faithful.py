@@ -81,9 +81,9 @@ def fitted_effect_names(decisions: list[dict]) -> tuple[str, ...]:
 
 
 def effect_rail(data: dict[str, RailRuns], steady: list[str], fit_speed_from_m_s: float) -> str | None:
-    """The steady rail with most runs the gradient fit uses (at or above ``fit_speed_from_m_s``): it fits the
-    shared effect parameters."""
-    fast = {r: sum(run.speed_m_s >= fit_speed_from_m_s for run in data[r].runs) for r in steady}
+    """The steady rail with most runs the gradient fit uses (:meth:`fitting.friction.RailRuns.gradient_fit_runs`):
+    it fits the shared effect parameters."""
+    fast = {r: len(data[r].gradient_fit_runs(fit_speed_from_m_s).runs) for r in steady}
     return max(fast, key=lambda r: (fast[r], len(data[r].runs))) if fast else None
 
 

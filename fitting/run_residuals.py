@@ -235,14 +235,17 @@ def _relations(f: float, base: dict[str, float]) -> list[tuple[str, float]]:
 
 
 def _frequency_in(g: LineGroup, run_id: str, base: dict[str, dict[str, float]]) -> float | None:
-    """Where line group ``g`` sits in a run: its own line there, else what its kind predicts
-    (order × the run's base frequency, or the fixed frequency); None for a single line of another run."""
-    own = [line.frequency_hz for line in g.lines if line.run_id == run_id]
-    if own:
-        return own[0]
+    """Where line group ``g`` sits in a run: what its kind says (order × the run's base frequency, or the
+    fixed frequency, its median over the runs), for a single line its own frequency; None for a single
+    line of another run. The kind, not the run's own peak, since a residual peak is pulled by its
+    neighbours: rig-twofold's 43.0 Hz line peaks at 43.33 Hz in v0.30_m50 (sidebands f ± f_s 0.75 Hz
+    away), which doubled at 2·f put its sideband 2·f − 2·f_z 1.2 Hz off."""
     if g.kind == "order" and g.family is not None and g.order is not None:
         return g.order * base[run_id][g.family]
-    return g.frequency_hz if g.kind == "fixed" else None
+    if g.kind == "fixed":
+        return g.frequency_hz
+    own = [line.frequency_hz for line in g.lines if line.run_id == run_id]
+    return own[0] if own else None
 
 
 def attach_companions(groups: list[LineGroup], runs: dict[str, Run], rig: Rig, resolution_hz: float) -> list[LineGroup]:

@@ -110,7 +110,8 @@ def test_the_bic_penalty_counts_held_parameters():
 def test_a_group_of_different_sidebands_at_different_speeds_belongs_to_its_line():
     """rig-twofold's false lines: the tracker groups 43 Hz + f_z (0.22 m/s) with 2·43 Hz − 2·f_z (0.30 m/s),
     and 2·43 Hz − f_z (0.22 m/s) with 43 Hz + 4·f_z (0.30 m/s). Each line is a sideband of the fixed line in
-    its own run, so both groups are its companions; a group with one line at no relation is not."""
+    its own run (of the fixed frequency, not of its run's pulled peak), so both groups are its companions;
+    a group with one line at no relation is not."""
     from fitting.run_residuals import LineGroup, ResidualLine, attach_companions, base_frequencies
     from jaxchain.rig import load_rig
 
@@ -126,8 +127,10 @@ def test_a_group_of_different_sidebands_at_different_speeds_belongs_to_its_line(
         lines = tuple(ResidualLine(rid, f, 15.0, 20.0) for rid, f in freqs.items())
         return LineGroup(kind, None, None, None, float(np.median(list(freqs.values()))), 15.0, lines)
 
-    fixed = group({rid: f0 for rid in runs})
-    upper = group({**{rid: f0 + fz[rid] for rid in slow}, fast: 2 * f0 - 2 * fz[fast]})
+    # the fixed line's residual peak in the fast run pulled 0.33 Hz up, its sideband there 0.57 Hz below
+    # 2·f − 2·f_z: both as rig-twofold's v0.30_m50 has them (43.33 Hz, 67.52 Hz)
+    fixed = group({**{rid: f0 for rid in runs}, fast: f0 + 0.33})
+    upper = group({**{rid: f0 + fz[rid] for rid in slow}, fast: 2 * f0 - 2 * fz[fast] - 0.57})
     second = group({**{rid: 2 * f0 - fz[rid] for rid in slow}, fast: f0 + 4 * fz[fast]})
     stray = group({**{rid: 2 * f0 - fz[rid] for rid in slow}, "v0.15_m10_A_z12": f0 + 7.7})  # at no relation
     parents = attach_companions([fixed, upper, second, stray], runs, rig, res)
