@@ -146,14 +146,17 @@ def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: boo
         fit_data = d.gradient_fit_runs(fit_speed_from_m_s)
         candidates = theta_c[None]
         if coarse_refit:
-            grid = start_grid(theta_c[:3], COARSE_REFIT_STARTS)
-            starts = np.concatenate([theta_c[None], np.hstack([grid, np.tile(theta_c[3:], (len(grid), 1))])])
+            n = len(FRICTION_NAMES)  # the spec's unknowns: the friction first, then the effect parameters
+            grid = start_grid(theta_c[:n], COARSE_REFIT_STARTS)
+            starts = np.concatenate([theta_c[None], np.hstack([grid, np.tile(theta_c[n:], (len(grid), 1))])])
             theta_range = np.concatenate([theta_range, starts * 1.6, starts * 0.5])
-            again = descend(RailSimulator(coarse, fit_data, spec, theta_range), starts,
-                            iterations=COARSE_REFIT_ITERATIONS, state=state, key="coarse_refit", progress=progress,
+        coarse_sim = RailSimulator(coarse, fit_data, spec, theta_range)
+        if coarse_refit:
+            again = descend(coarse_sim, starts, iterations=COARSE_REFIT_ITERATIONS, state=state, key="coarse_refit",
+                            progress=progress,
                             label=f"refit rail {d.rail} · coarse K={coarse.segment_links} with the effects")
             candidates = np.stack([again.theta, theta_c])
-        res = fine_gradient_fit(RailSimulator(coarse, fit_data, spec, theta_range), fine, d, fit_data, candidates,
+        res = fine_gradient_fit(coarse_sim, fine, d, fit_data, candidates,
                                 theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
                                 state=state, progress=progress)
         return res, [r.run_id for r in fit_data.runs]

@@ -160,6 +160,11 @@ def simple_fraction(order: float, max_denominator: int = 6, tolerance: float = 0
     return str(frac)
 
 
+def match_tolerance_hz(target_hz: float, resolution_hz: float) -> float:
+    """How far a line may sit from where a hypothesis puts it and still be that line: max(1.5 bins, 1 %)."""
+    return max(1.5 * resolution_hz, 0.01 * target_hz)
+
+
 def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resolution_hz: float,
                 min_runs: int = 3) -> list[LineGroup]:
     """Follow lines across runs (strongest first); each line joins one group.
@@ -172,14 +177,11 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
     left = sorted(lines, key=lambda line: -line.strength_db)
     groups = []
 
-    def tol(f):
-        return max(1.5 * resolution_hz, 0.01 * f)
-
     def matches(target_of_run) -> list[ResidualLine]:
         found: dict[str, ResidualLine] = {}
         for line in left:
             target = target_of_run(line.run_id)
-            if abs(line.frequency_hz - target) <= tol(target):
+            if abs(line.frequency_hz - target) <= match_tolerance_hz(target, resolution_hz):
                 best = found.get(line.run_id)
                 if best is None or abs(line.frequency_hz - target) < abs(best.frequency_hz - target):
                     found[line.run_id] = line
@@ -269,7 +271,7 @@ def attach_companions(groups: list[LineGroup], runs: dict[str, Run], rig: Rig, r
             if f is None:
                 return None
             names = [name for name, target in _relations(f, base[line.run_id])
-                     if abs(line.frequency_hz - target) <= max(1.5 * resolution_hz, 0.01 * target)]
+                     if abs(line.frequency_hz - target) <= match_tolerance_hz(target, resolution_hz)]
             if not names:
                 return None
             per_line.append(names)
