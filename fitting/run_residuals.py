@@ -193,24 +193,33 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
             ("order", fam, matches(lambda rid, fam=fam, ref=ref: ref.frequency_hz / base[ref.run_id][fam]
                                    * base[rid][fam])) for fam in FAMILIES]
         hypotheses.append(("fixed", None, matches(lambda rid, ref=ref: ref.frequency_hz)))
-
-        def telling(h):  # runs matched, if they can tell this hypothesis from a fixed line (or an order)
-            distinct = {round(base[m.run_id][h[1]] if h[0] == "order" else runs[m.run_id].speed_m_s, 9) for m in h[2]}
-            return len(h[2]) if len(h[2]) >= min_runs and len(distinct) >= 2 else 0
-
-        kind, fam, members = max(hypotheses, key=telling)  # max keeps the first of a tie
-        if telling((kind, fam, members)) == 0:
+        kind, fam, members = max(hypotheses, key=lambda h: _telling(*h, runs, base, min_runs))  # first of a tie
+        if not _telling(kind, fam, members, runs, base, min_runs):
             kind, fam, members = "single", None, [ref]
-        members = sorted(members, key=lambda line: line.frequency_hz)
-        order = fraction = None
-        if kind == "order" and fam is not None:
-            order = float(np.median([m.frequency_hz / base[m.run_id][fam] for m in members]))
-            fraction = simple_fraction(order) if fam == "meshing" else None
-        groups.append(LineGroup(kind, fam, order, fraction, float(np.median([m.frequency_hz for m in members])),
-                                float(np.median([m.strength_db for m in members])), tuple(members)))
+        groups.append(_group_of(kind, fam, members, base))
         used = {id(m) for m in members}
         left = [line for line in left if id(line) not in used]
     return groups
+
+
+def _telling(kind: str, family: str | None, lines, runs: dict[str, Run], base: dict[str, dict[str, float]],
+             min_runs: int) -> int:
+    """The number of runs in ``lines`` if they can tell hypothesis (kind, family) from the others — at least
+    ``min_runs`` runs at two or more speeds (for an order: base frequencies) — else 0."""
+    distinct = {round(base[m.run_id][family] if kind == "order" and family else runs[m.run_id].speed_m_s, 9)
+                for m in lines}
+    return len(lines) if len(lines) >= min_runs and len(distinct) >= 2 else 0
+
+
+def _group_of(kind: str, family: str | None, lines, base: dict[str, dict[str, float]]) -> LineGroup:
+    """The group of ``lines`` under hypothesis (kind, family): order and fraction, median frequency and strength."""
+    members = tuple(sorted(lines, key=lambda line: line.frequency_hz))
+    order = fraction = None
+    if kind == "order" and family is not None:
+        order = float(np.median([m.frequency_hz / base[m.run_id][family] for m in members]))
+        fraction = simple_fraction(order) if family == "meshing" else None
+    return LineGroup(kind, family, order, fraction, float(np.median([m.frequency_hz for m in members])),
+                     float(np.median([m.strength_db for m in members])), members)
 
 
 HARMONICS = (2, 3, 4)
@@ -250,42 +259,53 @@ def _frequency_in(g: LineGroup, run_id: str, base: dict[str, dict[str, float]]) 
     return own[0] if own else None
 
 
-def attach_companions(groups: list[LineGroup], runs: dict[str, Run], rig: Rig, resolution_hz: float) -> list[LineGroup]:
+def attach_companions(groups: list[LineGroup], runs: dict[str, Run], rig: Rig, resolution_hz: float,
+                      min_runs: int = 3) -> list[LineGroup]:
     """The groups that are no other's harmonic or sideband, each with its companions attached.
 
-    Groups are taken strongest first (strength × runs). A group is a companion of an earlier
-    (parent) group when every one of its lines sits, in its own run, at a relation to the parent
-    (:func:`_relations`: m·f, m·f ± k·f_z or f ± k·f_s) within max(1.5 bins, 1 %). The relation is
-    named once where it is the same in every run, else "r₁ / r₂ …" run by run: a group the line
-    tracker formed out of different sidebands at different speeds (on rig-twofold f + 1·f_z at
-    0.22 m/s and 2·f − 2·f_z at 0.30 m/s, which happen to share a meshing order) is still the
-    parent's, not a line of its own.
+    Groups are taken strongest first (strength × runs). A line of a group is a companion of an
+    earlier (parent) group when it sits, in its own run, at a relation to the parent
+    (:func:`_relations`: m·f, m·f ± k·f_z or f ± k·f_s) within max(1.5 bins, 1 %). The parent takes
+    those lines, as one companion group, line by line: the tracker groups by frequency alone, so one
+    group can hold a line's sidebands in some runs and a line of its own, or a coincidence, in others.
+    What is left stays a group if it still tells its hypothesis apart (``min_runs`` runs at two
+    speeds, :func:`_telling`) and goes on to the next parent; otherwise its lines go on as single
+    lines. The relation is named once where it is the same in every run, else "r₁ / r₂ …" run by
+    run: a group the line tracker formed out of different sidebands at different speeds (on
+    rig-twofold f + 1·f_z at 0.22 m/s and 2·f − 2·f_z at 0.30 m/s, which happen to share a meshing
+    order) is still the parent's, not a line of its own.
     """
     base = {rid: base_frequencies(run, rig) for rid, run in runs.items()}
     parents: list[LineGroup] = []
 
-    def relation(parent: LineGroup, g: LineGroup) -> str | None:
-        per_line = []
-        for line in g.lines:
-            f = _frequency_in(parent, line.run_id, base)
-            if f is None:
-                return None
-            names = [name for name, target in _relations(f, base[line.run_id])
-                     if abs(line.frequency_hz - target) <= match_tolerance_hz(target, resolution_hz)]
-            if not names:
-                return None
-            per_line.append(names)
-        common = [name for name in per_line[0] if all(name in names for names in per_line)]
-        if common:
-            return common[0]
-        return " / ".join(dict.fromkeys(names[0] for names in per_line))
+    def relations(parent: LineGroup, line: ResidualLine) -> list[str]:
+        f = _frequency_in(parent, line.run_id, base)
+        if f is None:
+            return []
+        return [name for name, target in _relations(f, base[line.run_id])
+                if abs(line.frequency_hz - target) <= match_tolerance_hz(target, resolution_hz)]
+
+    def attach(g: LineGroup) -> None:
+        for i, p in enumerate(parents):
+            names = [relations(p, line) for line in g.lines]
+            taken = [line for line, n in zip(g.lines, names) if n]
+            if not taken:
+                continue
+            per_line = [n for n in names if n]
+            common = [name for name in per_line[0] if all(name in n for n in per_line)]
+            rel = common[0] if common else " / ".join(dict.fromkeys(n[0] for n in per_line))
+            part = g if len(taken) == len(g.lines) else _group_of(g.kind, g.family, taken, base)
+            parents[i] = dataclasses.replace(p, companions=p.companions + ((rel, part),))
+            left = [line for line, n in zip(g.lines, names) if not n]
+            if not left:
+                return
+            if not _telling(g.kind, g.family, left, runs, base, min_runs):
+                for line in left:
+                    attach(_group_of("single", None, [line], base))
+                return
+            g = _group_of(g.kind, g.family, left, base)
+        parents.append(g)
 
     for g in sorted(groups, key=lambda g: -g.strength_db * len(g.lines)):
-        for i, p in enumerate(parents):
-            rel = relation(p, g)
-            if rel is not None:
-                parents[i] = dataclasses.replace(p, companions=p.companions + ((rel, g),))
-                break
-        else:
-            parents.append(g)
+        attach(g)
     return parents

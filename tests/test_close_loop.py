@@ -154,10 +154,10 @@ def test_fixed_frequency_line_is_reported_unexplained(tmp_path_factory, tmp_path
     line = doc["unexplained"][0]
     assert line["frequency_hz"] == pytest.approx(37.0, abs=0.25)
     assert line["order_locked"] is False
-    # the order lines the fixed ripple leaves were candidates, fitted and rejected out of sample
-    fitted_and_rejected = [e for e in doc["rejected"] if e.get("held_out_runs", {}).get("runs")]
-    assert fitted_and_rejected
-    for e in fitted_and_rejected:
+    # the order lines the fixed ripple leaves are its meshing sidebands, reported with it; a candidate still
+    # fitted is rejected out of sample (one that must be: test_a_fitted_candidate_whose_lines_are_absent_...)
+    assert any("f_z" in c["relation"] for c in line["companions"]), line["companions"]
+    for e in [e for e in doc["rejected"] if e.get("held_out_runs", {}).get("runs")]:
         absent = [x for x in e["predicted_lines"] if not x["present"]]
         assert absent or not e["held_out_runs"]["bic_gain"] > CFG.selection.min_bic_gain, e["evidence"]
     # the faithful refit of the friction leaves the fixed line out, as the candidates' fits did

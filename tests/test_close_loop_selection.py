@@ -111,7 +111,7 @@ def test_a_group_of_different_sidebands_at_different_speeds_belongs_to_its_line(
     """rig-twofold's false lines: the tracker groups 43 Hz + f_z (0.22 m/s) with 2·43 Hz − 2·f_z (0.30 m/s),
     and 2·43 Hz − f_z (0.22 m/s) with 43 Hz + 4·f_z (0.30 m/s). Each line is a sideband of the fixed line in
     its own run (of the fixed frequency, not of its run's pulled peak), so both groups are its companions;
-    a group with one line at no relation is not."""
+    of a group with one line at no relation, that line is not."""
     from fitting.run_residuals import LineGroup, ResidualLine, attach_companions, base_frequencies
     from jaxchain.rig import load_rig
 
@@ -134,9 +134,51 @@ def test_a_group_of_different_sidebands_at_different_speeds_belongs_to_its_line(
     second = group({**{rid: 2 * f0 - fz[rid] for rid in slow}, fast: f0 + 4 * fz[fast]})
     stray = group({**{rid: 2 * f0 - fz[rid] for rid in slow}, "v0.15_m10_A_z12": f0 + 7.7})  # at no relation
     parents = attach_companions([fixed, upper, second, stray], runs, rig, res)
-    assert [p.lines for p in parents] == [fixed.lines, stray.lines]
-    rel = {g.lines: r for r, g in parents[0].companions}
-    assert rel == {upper.lines: "f + 1·f_z / 2·f − 2·f_z", second.lines: "2·f − 1·f_z / f + 4·f_z"}
+    # the stray group's slow lines are 2·f − f_z too: the fixed line takes them, and its one line at no
+    # relation is left as a single line
+    assert [(p.kind, p.lines) for p in parents] == [("fixed", fixed.lines), ("single", stray.lines[-1:])]
+    rel = {g.run_ids: r for r, g in parents[0].companions}
+    assert rel == {upper.run_ids: "f + 1·f_z / 2·f − 2·f_z", second.run_ids: "2·f − 1·f_z / f + 4·f_z",
+                   stray.run_ids[:-1]: "2·f − 1·f_z"}
+
+
+def test_a_group_gives_up_the_lines_that_are_another_lines_sidebands():
+    """The tracker groups by frequency alone: a group at one fixed frequency can hold the 43 Hz line's lower
+    meshing sideband in the runs where 43 − f_z falls there, and lines of no relation in the others. The
+    parent takes the sidebands, line by line; what is left stays a group while it still tells a fixed line
+    (three runs at two speeds), and goes on as single lines when it does not."""
+    from fitting.run_residuals import LineGroup, ResidualLine, attach_companions, base_frequencies
+    from jaxchain.rig import load_rig
+
+    rig = load_rig()
+    runs = {r.run_id: r for r in (Run(run_id(v, m, "A", z), v, m, "A", z) for v, m, z in
+                                  ((0.30, 50.0, 12), (0.30, 10.0, 12), (0.22, 50.0, 12), (0.22, 10.0, 12),
+                                   (0.18, 50.0, 12), (0.05, 50.0, 12)))}
+    fz = {rid: base_frequencies(r, rig)["meshing"] for rid, r in runs.items()}
+    f0, res = 43.0, 100.0 / 409
+    fast = ["v0.30_m50_A_z12", "v0.30_m10_A_z12"]
+    at = f0 - fz[fast[0]]  # where the sideband sits at 0.30 m/s; elsewhere a line there is no sideband
+
+    def group(freqs: dict[str, float]) -> LineGroup:
+        lines = tuple(ResidualLine(rid, f, 15.0, 20.0) for rid, f in freqs.items())
+        return LineGroup("fixed", None, None, None, float(np.median(list(freqs.values()))), 15.0, lines)
+
+    fixed = group({rid: f0 for rid in runs})
+    for rid in runs:  # at 0.30 m/s 43 − f_z sits there; elsewhere no relation to 43 Hz does (43 − 2·f_z would at 0.15)
+        near = [abs(at - (m * f0 + k * fz[rid])) for m in (1, 2) for k in range(-4, 5)]
+        assert (min(near) < 1e-9) == (rid in fast)
+        assert rid in fast or min(near) > 1.0
+    for others, stays in ((["v0.22_m50_A_z12", "v0.18_m50_A_z12"], False),
+                          (["v0.22_m50_A_z12", "v0.22_m10_A_z12", "v0.05_m50_A_z12"], True)):
+        mixed = group({rid: at for rid in fast + others})
+        parents = attach_companions([fixed, mixed], runs, rig, res)
+        assert parents[0].lines == fixed.lines
+        assert [(r, set(g.run_ids)) for r, g in parents[0].companions] == [("f − 1·f_z", set(fast))]
+        rest = parents[1:]
+        if stays:
+            assert [(g.kind, set(g.run_ids)) for g in rest] == [("fixed", set(others))]
+        else:
+            assert sorted((g.kind, g.run_ids) for g in rest) == sorted(("single", (rid,)) for rid in others)
 
 
 def test_sidebands_and_harmonics_belong_to_their_line():
