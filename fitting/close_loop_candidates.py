@@ -9,6 +9,7 @@ model a candidate extends.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
@@ -134,5 +135,6 @@ def candidate_json(c: Candidate) -> dict:
 
 
 def candidate_from_json(doc: dict) -> Candidate:
-    return Candidate(**(doc | {"unknowns": tuple(doc["unknowns"]), "starts": np.asarray(doc["starts"], float),
-                               "span": tuple(doc["span"]), "fit_runs": tuple(doc.get("fit_runs", ()))}))
+    fields: dict[str, Any] = doc | {"unknowns": tuple(doc["unknowns"]), "starts": np.asarray(doc["starts"], float),
+                                    "span": tuple(doc["span"]), "fit_runs": tuple(doc.get("fit_runs", ()))}
+    return Candidate(**fields)

@@ -193,7 +193,8 @@ def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resol
             ("order", fam, matches(lambda rid, fam=fam, ref=ref: ref.frequency_hz / base[ref.run_id][fam]
                                    * base[rid][fam])) for fam in FAMILIES]
         hypotheses.append(("fixed", None, matches(lambda rid, ref=ref: ref.frequency_hz)))
-        kind, fam, members = max(hypotheses, key=lambda h: _telling(*h, runs, base, min_runs))  # first of a tie
+        # max keeps the first of a tie
+        kind, fam, members = max(hypotheses, key=lambda h: _telling(h[0], h[1], h[2], runs, base, min_runs))
         if not _telling(kind, fam, members, runs, base, min_runs):
             kind, fam, members = "single", None, [ref]
         groups.append(_group_of(kind, fam, members, base))
