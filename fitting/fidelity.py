@@ -162,10 +162,7 @@ def valley_scan(residuals, jacobian, end: FineDescent, *, state: ResumeState | N
     ``cost_rtol`` (in ``descent``), :func:`broyden_descent` goes on from the best for ``iterations``.
 
     Args:
-        residuals: z (C, k) → r (C, R), as for :func:`broyden_descent`.
-        jacobian: z (1, k) → (1, R, k), as for :func:`broyden_descent`.
-        end: the result of :func:`broyden_descent`.
-        descent: its other options (``refresh_every``, ``cost_rtol``, ``std``, ``std_fraction``).
+        residuals, jacobian: as for :func:`broyden_descent`; end: its result; descent: its other options.
 
     Returns:
         (the end point, the scan: direction, steps, costs, whether it moved on); both kept in ``state``.
