@@ -8,9 +8,7 @@ up for the reduction.  So :func:`fitting.friction.fit_friction` with a fine mode
 2. chooses the fine model's step by convergence (:mod:`jaxchain.convergence`);
 3. scores the coarse optimum and the best start-grid points on the fine model (:func:`fine_start`)
    and descends, in float64, from the best of them (:func:`broyden_descent`: a fine Jacobian by
-   central differences, Broyden's secant updates between fresh ones, stopped when the steps are negligible),
-   then tries steps along the least-determined direction and descends again from a better one
-   (:func:`valley_scan`: a budget of damped steps ends partway along a flat valley);
+   central differences, Broyden's secant updates between fresh ones, stopped when the steps are negligible);
 4. measures how far the reporting model is from a finer one (:func:`fidelity_table`) and widens the
    standard deviation by the parameter shift that difference would cause (:func:`fit_std`).
 
@@ -22,7 +20,6 @@ statistics by the fine model's offset at the coarse optimum and searches again
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -133,60 +130,6 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         fresh()
         keep()
     return FineDescent(z, cost, r, J, it, jacobians)
-
-
-VALLEY_STEPS = (-1.0, -0.5, 0.5, 1.0)
-"""Steps along the least-determined direction (scaled unknowns, natural scales) that :func:`valley_scan` tries."""
-
-VALLEY_ITERATIONS = 3
-"""Descent iterations from a better point the valley scan found."""
-
-
-def least_determined_direction(jacobian: np.ndarray) -> np.ndarray:
-    """The unit direction (k,) in which the residuals change least: J's right singular vector of the
-    smallest singular value, signed so that its largest entry is positive."""
-    v = np.linalg.svd(np.asarray(jacobian, float), full_matrices=False)[2][-1]
-    return v * np.sign(v[np.argmax(np.abs(v))])
-
-
-def valley_scan(residuals, jacobian, end: FineDescent, *, state: ResumeState | None = None, key: str = "valley",
-                iterations: int = VALLEY_ITERATIONS, progress: bool = False, label: str = "valley",
-                **descent) -> tuple[FineDescent, dict]:
-    """Try steps along the least-determined direction from a descent's end; descend again from a better point.
-
-    Along a flat valley Levenberg–Marquardt takes short, damped steps and a budget of a few fine
-    iterations ends partway: on rig-baseline rail A (K = 1) the fine cost was 24.64 at the end of six
-    iterations and 24.17 with H alone set to the truth's (H −44 %), while the local Jacobian's
-    Gauss–Newton step, and so the std, saw nothing of it. The fine cost of ``end.z`` + t·v for t in
-    :data:`VALLEY_STEPS` (one batched simulation) finds such a way on: if one is lower by more than
-    ``cost_rtol`` (in ``descent``), :func:`broyden_descent` goes on from the best for ``iterations``.
-
-    Args:
-        residuals, jacobian: as for :func:`broyden_descent`; end: its result; descent: its other options.
-
-    Returns:
-        (the end point, the scan: direction, steps, costs, whether it moved on); both kept in ``state``.
-    """
-    saved = None if state is None else state.get(key)
-    if saved is None:
-        v = least_determined_direction(end.jacobian)
-        points = end.z[None] + np.outer(VALLEY_STEPS, v)
-        costs = np.sum(residuals(points) ** 2, axis=1)
-        costs = np.where(np.isfinite(costs), costs, np.inf)
-        best = int(np.argmin(costs))
-        saved = {"direction": v.tolist(), "steps": list(VALLEY_STEPS), "costs": costs.tolist(), "end_cost": end.cost,
-                 "moved_on": bool(costs[best] < end.cost * (1 - descent.get("cost_rtol", 0.0))),
-                 "start": points[best].tolist()}
-        if state is not None:
-            state[key] = saved
-    if not saved["moved_on"]:
-        return end, saved
-    on = broyden_descent(residuals, jacobian, np.asarray(saved["start"]), iterations=iterations, state=state,
-                         key=f"{key}_descent", progress=progress, label=label, **descent)
-    if on.cost >= end.cost:
-        return end, saved
-    return dataclasses.replace(on, iterations=end.iterations + on.iterations,
-                               jacobians=end.jacobians + on.jacobians), saved
 
 
 def welch_noise(samples: int, segment: int) -> tuple[float, float]:
@@ -439,11 +382,9 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     z0 = np.asarray(chosen["candidates"][chosen["best"]])
     s_eff, corr = welch_noise(fine.samples - fine.start, int(round(SEGMENT_S * fine_model.rig.sample_rate_hz)))
     bins = int(np.count_nonzero(fit_data.weights))
-    rule: dict[str, Any] = {"refresh_every": FINE_REFRESH, "cost_rtol": FINE_COST_RTOL,
-                            "std_fraction": FINE_STD_FRACTION, "std": lambda J, r: fit_std(J, r, bins, corr)[0]}
     fd = broyden_descent(res, jac, z0, iterations=iterations, state=state, key="fine", progress=progress,
-                         label=label, **rule)
-    fd, scan = valley_scan(res, jac, fd, state=state, progress=progress, label=f"{label} · valley", **rule)
+                         label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL,
+                         std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION)
     theta = fd.z * scale
     finer = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=fine.dt_s / 2, float64=True)
     psd_finer = finer.spectra(theta)[0]
@@ -479,8 +420,6 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
             "fine_iterations": fd.iterations, "fine_jacobians": fd.jacobians, "fine_cost": fd.cost,
-            "valley_scan": {"direction": dict(zip(names, scan["direction"])), "steps": scan["steps"],
-                            "costs": scan["costs"], "end_cost": scan["end_cost"], "moved_on": scan["moved_on"]},
             "fine_start": {"candidates": [dict(zip(names, map(float, c * scale)))
                                           for c in np.asarray(chosen["candidates"])],
                            "fine_costs": chosen["costs"], "chosen": chosen["best"]},

@@ -10,12 +10,10 @@ from fitting.fidelity import (
     broyden_descent,
     fine_start,
     fit_std,
-    least_determined_direction,
     parameter_shift,
     remaining_step,
     run_clustered_covariance,
     statistics_std,
-    valley_scan,
 )
 from jaxchain import FrictionParams, build_model, load_params, load_rig
 from jaxchain.convergence import TOLERANCE, converged_time_step, record_statistics
@@ -224,48 +222,3 @@ def test_fine_start_takes_the_lowest_fine_cost_and_resumes_without_simulating(tm
     np.testing.assert_allclose(chosen["costs"], np.sum((cands - target) ** 2, axis=1))
     again = fine_start(res, cands, ResumeState(tmp_path / "s.json", fp))
     assert again == chosen and calls == [3]  # resumed from the saved state
-
-
-def test_least_determined_direction_is_the_weakest_singular_direction():
-    rng = np.random.default_rng(8)
-    U = np.linalg.qr(rng.normal(size=(12, 3)))[0]
-    V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    J = U @ np.diag([5.0, 1.0, 0.01]) @ V.T
-    v = least_determined_direction(J)
-    np.testing.assert_allclose(abs(v @ V[:, 2]), 1.0, rtol=1e-9)  # ±V's third column
-    assert v[np.argmax(np.abs(v))] > 0 and np.linalg.norm(J @ v) == pytest.approx(0.01)
-
-
-def test_valley_scan_leaves_a_local_minimum_along_a_textured_valley_and_stays_at_the_global_one(tmp_path):
-    """A stiff combination 10·(z₀ + 0.3·z₁ − 1) and a weak one along the valley, 0.3·(z₁ − 2) + 0.15·sin(3.5·z₁),
-    which is textured: the descent from (1, 0) ends in the local minimum near z₁ = 0.62, however long it runs;
-    a step of 1 along the valley lands in the basin of the global one. Minima by brute force on the valley."""
-    def res(z):
-        z = np.atleast_2d(z)
-        stiff = 10 * (z[:, :1] + 0.3 * z[:, 1:] - 1.0)
-        weak = 0.3 * (z[:, 1:] - 2.0) + 0.15 * np.sin(3.5 * z[:, 1:])
-        return np.concatenate([np.repeat(stiff, 20, axis=1), np.repeat(weak, 20, axis=1)], axis=1)
-
-    def jac(z):
-        return np.stack([(res(z + 1e-6 * e) - res(z - 1e-6 * e)) / 2e-6 for e in np.eye(2)], axis=-1)
-
-    z1 = np.linspace(-2.0, 5.0, 70001)
-    cost = np.sum(res(np.stack([1 - 0.3 * z1, z1], axis=1)) ** 2, axis=1)
-    minima = z1[signal.argrelmin(cost)[0]]
-    best, local = z1[np.argmin(cost)], minima[np.argmin(np.abs(minima - 0.6))]
-    assert abs(best - local) > 1.0
-    rule = {"refresh_every": 3, "cost_rtol": 1e-3}
-    end = broyden_descent(res, jac, np.array([1.0, 0.0]), iterations=60, **rule)
-    assert abs(end.z[1] - local) < 0.02  # stuck
-    fp = Fingerprint.of("test", options={"case": 9})
-    out, scan = valley_scan(res, jac, end, state=ResumeState(tmp_path / "s.json", fp), **rule)
-    assert scan["moved_on"] and abs(out.z[1] - best) < 0.02 and out.cost < 1e-3 * end.cost
-    assert out.iterations > end.iterations and out.jacobians > end.jacobians
-    again, rescan = valley_scan(res, jac, out, **rule)  # at the global minimum no step is better
-    assert not rescan["moved_on"] and again is out
-
-    def refuse(z):
-        raise AssertionError("resumed from the saved state, nothing to simulate")
-
-    resumed, _ = valley_scan(refuse, refuse, end, state=ResumeState(tmp_path / "s.json", fp), **rule)
-    np.testing.assert_allclose(resumed.z, out.z, rtol=1e-12)
