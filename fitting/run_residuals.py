@@ -13,7 +13,7 @@ A line is followed across runs of different speed and teeth:
   f_z (links × smaller) that matches in exactly the same runs, and the tie
   rule always gave the line to the meshing family;
 * **fixed** — it sits at the same frequency in Hz whatever the speed;
-* **single** — not followed: seen in fewer than ``min_runs`` runs (default 3), or only
+* **single** — not followed: seen in fewer than ``min_runs`` runs (default :data:`MIN_RUNS`, 3), or only
   in runs that cannot tell the hypotheses apart (all at the same speed, or
   for an order all with the same base frequency).
 
@@ -43,6 +43,10 @@ from jaxchain.rig import Rig, Run
 
 FAMILIES = ("meshing", "sprocket")
 """Base frequencies an order may refer to (see :func:`base_frequencies`)."""
+
+
+MIN_RUNS = 3
+"""Runs a line must be seen in (at two speeds) to be followed as an order or a fixed line, not a single one."""
 
 
 def base_frequencies(run: Run, rig: Rig) -> dict[str, float]:
@@ -166,7 +170,7 @@ def match_tolerance_hz(target_hz: float, resolution_hz: float) -> float:
 
 
 def group_lines(lines: list[ResidualLine], runs: dict[str, Run], rig: Rig, resolution_hz: float,
-                min_runs: int = 3) -> list[LineGroup]:
+                min_runs: int = MIN_RUNS) -> list[LineGroup]:
     """Follow lines across runs (strongest first); each line joins one group.
 
     Two lines match when their frequencies (or, for an order, their ratios to
@@ -261,7 +265,7 @@ def _frequency_in(g: LineGroup, run_id: str, base: dict[str, dict[str, float]]) 
 
 
 def attach_companions(groups: list[LineGroup], runs: dict[str, Run], rig: Rig, resolution_hz: float,
-                      min_runs: int = 3) -> list[LineGroup]:
+                      min_runs: int = MIN_RUNS) -> list[LineGroup]:
     """The groups that are no other's harmonic or sideband, each with its companions attached.
 
     Groups are taken strongest first (strength × runs). A line of a group is a companion of an
