@@ -4,19 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 
 def material_from_hysteresis_fit(path: Path):
-    """ZenerParams from a hysteresis_fit.json (values in the paper's units)."""
+    """(ZenerParams, their stds {field: SI}) from a hysteresis_fit.json (values in the paper's units; a
+    missing or non-finite std is left out)."""
     from jaxchain.errors import DatasetError
     from jaxchain.params import ZenerParams
 
     try:
         doc = json.loads(Path(path).read_text())
         p = doc["params"]
-        return ZenerParams.from_paper_units(*(float(p[k]["value"]) for k in ("p1", "p2", "p3", "p4", "p5")))
+        names = ("p1", "p2", "p3", "p4", "p5")
+        material = ZenerParams.from_paper_units(*(float(p[k]["value"]) for k in names))
+        std = ZenerParams.from_paper_units(*(float(p[k].get("std", "nan")) for k in names))
+        return material, {k: v for k, v in vars(std).items() if math.isfinite(v) and v > 0}
     except FileNotFoundError:
         raise DatasetError(path, None, "file not found") from None
     except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
@@ -74,7 +79,8 @@ def _run(args: argparse.Namespace) -> int:
 
     ds = load_dataset(args.dataset)  # validate everything before anything is written
     pset = load_params(args.params)
-    material = material_from_hysteresis_fit(args.hysteresis_fit) if args.hysteresis_fit else pset.material
+    material, material_std = (material_from_hysteresis_fit(args.hysteresis_fit) if args.hysteresis_fit
+                              else (pset.material, None))
     model = cached_model(ds.rig, args.segment_links)
     fine = cached_model(ds.rig, args.fine_segment_links) if args.fine_segment_links else None
     args.out.mkdir(parents=True, exist_ok=True)
@@ -83,7 +89,7 @@ def _run(args: argparse.Namespace) -> int:
                            starts=args.starts, descents=args.descents, iterations=args.iterations,
                            fit_speed_from_m_s=args.fit_speed_from, prior_weight=args.prior_weight,
                            fine_model=fine, fine_iterations=args.fine_iterations, fine_starts=args.fine_starts,
-                           compare=not args.no_compare,
+                           compare=not args.no_compare, material_std=material_std,
                            state_dir=args.out, restart=args.restart)
     except StaleStateError as exc:
         print(f"jaxchain fit-friction: error: {exc}", file=sys.stderr)

@@ -240,6 +240,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     # 1. material
     t0 = time.perf_counter()
     material, effect_params = pset.material, EffectParams()
+    material_std: dict[str, float] | None = None  # the hysteresis fit's, where there is one
     effects: frozenset[str] = frozenset()
     if (dataset.path / "hysteresis.csv").exists():
         mat = state.get("material")
@@ -260,6 +261,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         material = ZenerParams(**mat["material_SI"])
         effects = frozenset(mat["enabled"])
         effect_params = EffectParams(**mat["effect_params_SI"])
+        material_std = mat.get("material_std_SI")
         report.baseline["hysteresis_rmse_N"] = mat["baseline_rmse_N"]
         report.final["hysteresis_rmse_N"] = mat["final_rmse_N"]
         record_decisions(report, mat["decisions"])
@@ -388,7 +390,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             saved = faithful_refit(model, faithful.model, masked, steady, current, fitted_effect_names(decisions),
                                    iterations=cfg.faithful_iterations, fit_speed_from_m_s=cfg.fit_speed_from_m_s,
                                    state_dir=state_dir, fingerprint=options, restart=restart, progress=progress,
-                                   coarse_refit=bool(fitted_effect_names(decisions) or fixed), log=log).to_json()
+                                   coarse_refit=bool(fitted_effect_names(decisions) or fixed),
+                                   material_std=material_std, log=log).to_json()
             for r, info in saved["info"].items():
                 ids = {run.run_id for run in data[r].runs}
                 info["masked_fixed_lines"] = [[run, f] for run, f in fixed if run in ids]

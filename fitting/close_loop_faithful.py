@@ -90,7 +90,7 @@ def effect_rail(data: dict[str, RailRuns], steady: list[str], fit_speed_from_m_s
 def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRuns], steady: list[str],
                    current: RunModel, effect_names: tuple[str, ...], *, iterations: int, fit_speed_from_m_s: float,
                    state_dir: Path | None, fingerprint: dict, restart: bool, progress: bool, coarse_refit: bool = False,
-                   log=print) -> FaithfulFit:
+                   material_std: dict[str, float] | None = None, log=print) -> FaithfulFit:
     """Refit every rail on the faithful model ``fine`` from ``current`` (the reduced model's fit).
 
     Args:
@@ -103,6 +103,8 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
             friction of phase 2 was fitted before either was known (on rig-twofold μ0 +28 %, G −80 %,
             too far for a few faithful iterations). The faithful model then starts from the better
             (by its own cost) of that and the reduced model's values.
+        material_std: the material fit's stds (SI); a steady rail's std then includes what they pass
+            on to its parameters (:func:`fitting.fidelity.material_conditioning`).
     """
     lead = effect_rail(data, steady, fit_speed_from_m_s)
     order = ([lead] if lead else []) + [r for r in sorted(data) if r != lead]
@@ -115,7 +117,7 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
                                 "rail": rail, "names": list(names), "start": theta_c.tolist(),
                                 "effects": sorted(model.effects), "effect_params": field_floats(model.effect_params),
                                 "fine_segments": fine.segments, "iterations": iterations,
-                                "coarse_refit": coarse_refit}), restart=restart)
+                                "coarse_refit": coarse_refit, "material_std": material_std}), restart=restart)
         spec = model.spec(rail, names)
         theta_range = np.stack([theta_c * 1.6, theta_c * 0.5])
         d = data[rail]
@@ -125,7 +127,7 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
         done = state.get("result")  # a rail finished before an interruption
         if done is None:
             res, runs = _fit_rail(coarse, fine, d, spec, theta_c, theta_range, rail in steady, iterations,
-                                  fit_speed_from_m_s, state, progress, coarse_refit)
+                                  fit_speed_from_m_s, state, progress, coarse_refit, material_std)
             done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(),
                     "info": _rail_info(rail, names, theta_c, res, kind, runs)}
             state["result"] = done
@@ -140,7 +142,7 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
 
 def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: bool, iterations: int,
               fit_speed_from_m_s: float, state: ResumeState, progress: bool,
-              coarse_refit: bool) -> tuple[FineResult, list[str]]:
+              coarse_refit: bool, material_std: dict[str, float] | None) -> tuple[FineResult, list[str]]:
     """One rail's fine fit (gradient on a steady rail, the corrected grid on a stick–slip one) and its runs."""
     if steady:
         fit_data = d.gradient_fit_runs(fit_speed_from_m_s)
@@ -158,7 +160,7 @@ def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: boo
             candidates = np.stack([again.theta, theta_c])
         res = fine_gradient_fit(coarse_sim, fine, d, fit_data, candidates,
                                 theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
-                                state=state, progress=progress)
+                                state=state, progress=progress, material_std=material_std)
         return res, [r.run_id for r in fit_data.runs]
     span = np.array([0.3 * abs(theta_c[0]), 2.0 * abs(theta_c[1]), 0.0]) / 3
     res = fine_stick_slip_fit(RailSimulator(coarse, d, spec, theta_range), fine, d, theta_c, np.zeros(3), theta_range,

@@ -55,7 +55,8 @@ def record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
 
 def material_json(diag) -> dict:
     """What the close loop keeps of a :class:`fitting.material.MaterialDiagnosis` (JSON-able)."""
-    return {"material_SI": field_floats(diag.params), "enabled": list(diag.effects),
+    return {"material_SI": field_floats(diag.params), "material_std_SI": {k: float(v) for k, v in diag.std.items()},
+            "enabled": list(diag.effects),
             "effect_params_SI": field_floats(diag.effect_params), "baseline_rmse_N": float(diag.baseline_rmse_N),
             "final_rmse_N": float(diag.final_rmse_N), "noise_N": float(diag.noise_N),
             "leftover": diag.leftover.to_json_dict(),  # the report's "leftover material residual" section

@@ -56,8 +56,12 @@ from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_record
 from ._lm import SPECTRAL, central_differences, gauss_newton_covariance, lm_host
 from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
 
-PARAMETER_SCALE = {"mu0": 0.02, "G_s_per_m": 0.1, "H_m_per_N": 1e-4} | EFFECT_SCALE
-"""Natural scale of every parameter a spectral fit may move (SI)."""
+MATERIAL_SCALE = {"p1_N_per_m": 1e4, "p2_N_per_m": 1e4, "p3_Ns_per_m": 1e4, "p4_per_m": 10.0, "p5_s_per_m": 10.0}
+"""About 1 % of each Zener_M parameter of a plastic chain (SI): their scale where a spectral simulation
+varies them (:func:`fitting.fidelity.material_conditioning`)."""
+
+PARAMETER_SCALE = {"mu0": 0.02, "G_s_per_m": 0.1, "H_m_per_N": 1e-4} | EFFECT_SCALE | MATERIAL_SCALE
+"""Natural scale of every parameter a spectral simulation may vary (SI)."""
 
 
 
@@ -145,7 +149,7 @@ class ModelSpec:
         material, drive: fixed (SI).
         friction: fixed (μ0, G, H), (3,); those named in ``names`` come from θ instead.
         effects: switched-on model extensions; effect_params: their fixed parameters.
-        names: the unknowns θ, in order: friction names and fields of EffectParams.
+        names: the unknowns θ, in order: friction names, fields of EffectParams and of ZenerParams.
     """
 
     material: ZenerParams
@@ -171,7 +175,8 @@ class ModelSpec:
         fx = {f.name: value.get(f.name, full(getattr(self.effect_params, f.name)))
               for f in dataclasses.fields(self.effect_params)}
         return ModelParams(
-            material=jax.tree_util.tree_map(full, self.material),
+            material=type(self.material)(**{f.name: value.get(f.name, full(getattr(self.material, f.name)))
+                                            for f in dataclasses.fields(self.material)}),
             friction=FrictionParams(*fr),
             drive=jax.tree_util.tree_map(full, self.drive),
             run=RunConditions(rep([r.speed_m_s for r in runs]), rep([r.load_kg for r in runs]),
@@ -429,7 +434,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                  prior_weight: float = 0.0, grid_points: int = 5, grid_rounds: int = 3,
                  effects: frozenset[str] = frozenset(), effect_params: EffectParams = EffectParams(),
                  fine_model: ChainModel | None = None, fine_iterations: int = 12, fine_starts: int = 3,
-                 compare: bool = True,
+                 compare: bool = True, material_std: dict[str, float] | None = None,
                  state_dir: Path | None = None, restart: bool = False, progress: bool = True) -> FrictionFit:
     """Fit μ0, G, H of every rail (or ``rails``) to the rail's runs.
 
@@ -452,7 +457,9 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
     finer-model shift, ``rails[rail]["fidelity"]`` tells the models, steps and the coarse-vs-fine
     difference, and with ``compare`` :attr:`FrictionFit.fidelity` the comparison across models.
     "before" errors are then the coarse model's at the friction.csv start, "after" the fine model's.
-    Without it, the fit is the single-model one of earlier versions.
+    Without it, the fit is the single-model one of earlier versions. ``material_std`` ({field of
+    ZenerParams: std, SI}, the hysteresis fit's): the fine fit's std then includes what the material's
+    uncertainty passes on to the friction (:func:`fitting.fidelity.material_conditioning`).
 
     With ``state_dir``, each rail's progress is saved in
     ``state_dir/.friction_<rail>_state.json`` (:class:`jaxchain.resume.ResumeState`,
@@ -474,6 +481,8 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
     if fine_model is not None:
         settings |= {"fine_segments": fine_model.segments, "fine_iterations": fine_iterations,
                      "fine_starts": fine_starts, "compare": compare}
+        if material_std:
+            settings["material_std"] = material_std
     coarse = "" if fine_model is None else f" · coarse K={model.segment_links}"
     for rail in rails:
         t0 = time.perf_counter()
@@ -510,7 +519,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                 candidates = np.concatenate([theta[None], np.asarray(others)[:fine_starts]])
                 fine = fine_gradient_fit(sim, fine_model, data, fit_data, candidates, theta_range, prior=start,
                                          prior_weight=prior_weight, iterations=fine_iterations, compare=compare,
-                                         state=state, progress=progress)
+                                         state=state, progress=progress, material_std=material_std)
                 method += f", then Broyden updates on the fine model {fine.info['reporting_model']}"
         if fit_data is not data:
             sim = RailSimulator(model, data, spec, theta_range)

@@ -5,6 +5,7 @@ The first four are issue 15's: each ran (or ended in a traceback) before the run
 
 from __future__ import annotations
 
+import json
 import re
 
 import pytest
@@ -105,3 +106,22 @@ def test_a_subcommands_own_refusal_is_one_line_and_exit_2(tmp_path, capsys):
     assert main(["fit-hysteresis", str(tmp_path), "--out", str(tmp_path / "o"), "--starts", "0"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("jaxchain fit-hysteresis: error: ") and "--starts" in err and err.count("\n") == 1
+
+
+def test_fit_friction_reads_the_material_and_its_stds_from_a_hysteresis_fit(tmp_path):
+    """Paper units to SI (×1000) for values and stds; a std that is missing or NaN is left out; a
+    file without p1…p5 names the file and the field."""
+    from fitting.cli_friction import material_from_hysteresis_fit
+    from jaxchain.errors import DatasetError
+
+    params = {f"p{i}": {"value": 1000.0 * i, "std": 0.5 * i} for i in range(1, 6)}
+    params["p4"]["std"] = float("nan")
+    del params["p5"]["std"]
+    path = tmp_path / "hysteresis_fit.json"
+    path.write_text(json.dumps({"params": params}), encoding="utf-8")
+    material, std = material_from_hysteresis_fit(path)
+    assert material.p2_N_per_m == 2.0e6 and material.p5_s_per_m == 5.0e6
+    assert std == {"p1_N_per_m": 500.0, "p2_N_per_m": 1000.0, "p3_Ns_per_m": 1500.0}
+    path.write_text(json.dumps({"params": {"p1": {"value": 1.0}}}), encoding="utf-8")
+    with pytest.raises(DatasetError, match="params"):
+        material_from_hysteresis_fit(path)

@@ -10,6 +10,7 @@ from fitting.fidelity import (
     broyden_descent,
     fine_start,
     fit_std,
+    material_shift_covariance,
     parameter_shift,
     remaining_step,
     run_clustered_covariance,
@@ -119,6 +120,30 @@ def test_std_parts_against_the_textbook_formulas():
     np.testing.assert_allclose(shift, [-0.1, 0.2], atol=1e-9)
     std2, _, _ = fit_std(J, r, 200, 2.0, shift)
     np.testing.assert_allclose(std2, np.sqrt(std**2 + shift**2))
+
+
+def test_material_shift_covariance_is_the_two_step_estimates_closed_form():
+    """A linear model r(θ, m) = Aθ + Bm − y fitted for θ with m held at m̂: θ̂(m) = A⁺(y − Bm), so the
+    uncertainty σ of m passes on A⁺B diag(σ²) BᵀA⁺ᵀ (Murphy & Topel 1985) — from residuals alone. A
+    prior's rows (in J and r, not in the perturbed rows) do not move."""
+    rng = np.random.default_rng(11)
+    A, B, y = rng.normal(size=(120, 3)), rng.normal(size=(120, 2)), rng.normal(size=120)
+    m_hat, sigma = rng.normal(size=2), np.array([0.3, 0.05])
+    theta = np.linalg.lstsq(A, y - B @ m_hat, rcond=None)[0]
+    r = A @ theta + B @ m_hat - y
+    perturbed = np.stack([A @ theta + B @ (m_hat + s) - y for s in np.diag(sigma)])
+    prior = 0.7 * np.eye(3)
+    J, r_all = np.vstack([A, prior]), np.concatenate([r, np.zeros(3)])
+    cov, shifts = material_shift_covariance(np.vstack([A, np.zeros((3, 3))]), r_all, perturbed)
+    Ap = np.linalg.pinv(A)
+    np.testing.assert_allclose(cov, Ap @ B @ np.diag(sigma**2) @ B.T @ Ap.T, rtol=1e-9)
+    for j, s in enumerate(np.diag(sigma)):  # each shift is the refit's move with m_j moved by σ_j
+        np.testing.assert_allclose(shifts[j], np.linalg.lstsq(A, y - B @ (m_hat + s), rcond=None)[0] - theta,
+                                   atol=1e-12)
+    cov_p, _ = material_shift_covariance(J, r_all, perturbed)  # with the prior in the fit: a smaller move
+    assert np.all(np.diag(cov_p) < np.diag(cov))
+    std, _, parts = fit_std(A, r, 120, 1.0, conditioning=cov)
+    np.testing.assert_allclose(std, np.sqrt(parts["gauss_newton_std"] ** 2 + np.diag(cov)))
 
 
 def test_central_differences_are_exact_on_a_quadratic_and_hold_zero_steps():

@@ -12,6 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fitting.fidelity import material_conditioning
 from fitting.friction import (
     ModelSpec,
     RailSimulator,
@@ -90,3 +91,33 @@ def test_ladder_recovers_friction_of_a_finer_model_within_the_targets_and_its_2_
     assert len(start["candidates"]) == 4 and start["fine_costs"][start["chosen"]] == min(start["fine_costs"])
     assert fid["fine_cost"] <= min(start["fine_costs"])
     assert fit.spectral_error_db["after"] < fit.spectral_error_db["before"]
+
+
+def test_material_conditioning_is_the_refit_shift_of_a_material_moved_by_its_std(finer_data):
+    """The shift of θ that :func:`material_conditioning` finds for each material parameter moved by its
+    std — simulated with the material among θ's names — is −J⁺Δr from a simulator built on the moved
+    material itself; fitted, unknown and zero-std fields are left out."""
+    ds, pset, truth, _ = finer_data
+    data = prepare_rail(ds, "A", 5.0, (0.5, 100.0))
+    spec, model = ModelSpec(pset.material, pset.drive), build_model(ds.rig, 1)
+    theta = np.array([truth.mu0, truth.G_s_per_m, truth.H_m_per_N])
+    span = np.stack([theta * 1.6, theta * 0.5])
+    sim = RailSimulator(model, data, spec, span, float64=True)
+    res, jac = scaled_residuals(sim)
+    z = theta / spec.scale
+    J, r = jac(z[None])[0], res(z[None])[0]
+    std = {"p1_N_per_m": 0.02 * pset.material.p1_N_per_m, "p5_s_per_m": 0.2 * pset.material.p5_s_per_m,
+           "p2_N_per_m": 0.0, "mu0": 0.01, "not_a_field": 1.0}
+    cov, shifts = material_conditioning(model, data, spec, span, sim.dt_s, theta, std, J, r, None)
+    assert set(shifts) == {"p1_N_per_m", "p5_s_per_m"}
+    expected = []
+    for field in shifts:
+        moved = dataclasses.replace(spec, material=dataclasses.replace(
+            pset.material, **{field: getattr(pset.material, field) + std[field]}))
+        r_moved = scaled_residuals(RailSimulator(model, data, moved, span, dt_s=sim.dt_s, float64=True))[0](z[None])[0]
+        expected.append(-np.linalg.pinv(J) @ (r_moved - r))
+        got = np.array([shifts[field][n] for n in spec.names]) / spec.scale
+        np.testing.assert_allclose(got, expected[-1], rtol=1e-3, atol=1e-3 * np.abs(expected[-1]).max())
+        assert np.abs(expected[-1]).max() > 1e-3  # the material moves the spectra, so the fit would move
+    np.testing.assert_allclose(cov, np.array(expected).T @ np.array(expected), rtol=1e-3, atol=1e-9)
+    assert material_conditioning(model, data, spec, span, sim.dt_s, theta, {"mu0": 0.01}, J, r, None) is None
