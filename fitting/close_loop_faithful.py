@@ -104,7 +104,7 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
             too far for a few faithful iterations). The faithful model then starts from the better
             (by its own cost) of that and the reduced model's values.
         material_std: the material fit's stds (SI); a steady rail's std then includes what they pass
-            on to its parameters (:func:`fitting.fidelity.material_conditioning`).
+            on to its parameters (:func:`fitting.material_coupling.material_conditioning`).
     """
     lead = effect_rail(data, steady, fit_speed_from_m_s)
     order = ([lead] if lead else []) + [r for r in sorted(data) if r != lead]

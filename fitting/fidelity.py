@@ -178,7 +178,7 @@ def fit_std(jacobian: np.ndarray, residuals: np.ndarray, bins: int, correlation:
     * ``shift``: the first-order parameter shift −(JᵀJ)⁻¹Jᵀ(r_finer − r) a finer model's residuals
       would cause, added in quadrature (the discrepancy left in the reporting model).
     * ``conditioning``: the covariance (k, k) that the fixed parameters' own uncertainty passes on
-      (:func:`material_shift_covariance`), added.
+      (:func:`fitting.material_coupling.material_shift_covariance`), added.
 
     Args:
         jacobian: (R, k); residuals: (R,); bins: the residuals that carry weight (in band).
@@ -204,30 +204,6 @@ def fit_std(jacobian: np.ndarray, residuals: np.ndarray, bins: int, correlation:
                         "gauss_newton_std": gn, "run_clustered_std": clustered,
                         "reduction_shift": None if shift is None else np.asarray(shift),
                         "conditioning_std": None if conditioning is None else np.sqrt(np.diag(conditioning))}
-
-
-def material_shift_covariance(jacobian: np.ndarray, residuals: np.ndarray,
-                              perturbed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The covariance of θ that the uncertainty of parameters the fit holds fixed passes on to it.
-
-    A two-step estimate (Murphy & Topel 1985): the friction is fitted with the material held at the
-    hysteresis fit's values m̂, so Var θ̂ gains (∂θ̂/∂m) Σ_m (∂θ̂/∂m)ᵀ.  Row j of ``perturbed`` is the
-    residual vector with parameter j moved by its standard deviation σ_j; the refit that would follow
-    moves θ by s_j = −J⁺(r_j − r) (first order), and with the σ_j independent the covariance is Σ_j s_j s_jᵀ.
-
-    Args:
-        jacobian: (R, k) and residuals: (R,) at the fit (rows past those of ``perturbed``, e.g. a
-            prior's, do not move with the fixed parameters).
-        perturbed: (m, R') with R' ≤ R, one row per fixed parameter moved by its std.
-
-    Returns:
-        (covariance (k, k), shifts s_j (m, k)).
-    """
-    perturbed = np.atleast_2d(np.asarray(perturbed, float))
-    delta = np.zeros((perturbed.shape[0], residuals.size))
-    delta[:, :perturbed.shape[1]] = perturbed - residuals[None, :perturbed.shape[1]]
-    shifts = -(np.linalg.pinv(jacobian) @ delta.T).T
-    return shifts.T @ shifts, shifts
 
 
 def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray) -> np.ndarray:
@@ -386,56 +362,6 @@ def fine_start(residuals, candidates_z: np.ndarray, state: ResumeState | None, k
     return saved
 
 
-def material_conditioning(fine_model, fit_data, spec, theta_range: np.ndarray, dt_s: float, theta: np.ndarray,
-                          material_std: dict[str, float], jacobian: np.ndarray, residuals: np.ndarray,
-                          state: ResumeState | None,
-                          key: str = "material_conditioning") -> tuple[np.ndarray, dict] | None:
-    """What the uncertainty of the material the fit holds fixed passes on to θ (:func:`material_shift_covariance`).
-
-    The fine model's residuals at θ, and at θ with each fixed parameter of ``material_std`` moved by
-    its std, in one batched simulation of the fit's runs; the shifts are kept in ``state[key]``.  On
-    rig-baseline rail A the close loop's material (p3 −0.17 %, p5 +0.21 % from the truth, within
-    their stds) moved the faithful optimum of H by about 0.9·10⁻⁴ m/N (docs/friction.md).
-
-    Args:
-        spec: the fit's model spec; jacobian (R, k) and residuals (R,): the fine descent's end, in
-            the scaled unknowns.
-        material_std: {field of ZenerParams, or of EffectParams of a switched-on effect: std, SI};
-            the fields ``spec`` fits, and zero or non-finite stds, are left out.
-
-    Returns:
-        None without such fields, else (covariance (k, k) in the scaled unknowns,
-        {field: the shift of θ it causes, {unknown: SI}}).
-    """
-    from jaxchain.effects import EFFECT_FIELDS
-
-    from .friction import RailSimulator, scaled_residuals
-
-    fixed = {f.name: float(getattr(spec.material, f.name)) for f in dataclasses.fields(spec.material)}
-    fixed |= {f: float(getattr(spec.effect_params, f)) for e in sorted(spec.effects) for f in EFFECT_FIELDS[e]}
-    fields = [f for f, sd in material_std.items()
-              if f in fixed and f not in spec.names and np.isfinite(sd) and sd > 0]
-    if not fields:
-        return None
-    saved = None if state is None else state.get(key)
-    if saved is None:
-        base = np.array([fixed[f] for f in fields])
-        points = np.tile(np.concatenate([theta, base]), (len(fields) + 1, 1))
-        points[1:, theta.size:] += np.diag([material_std[f] for f in fields])
-        spec_m = dataclasses.replace(spec, names=tuple(spec.names) + tuple(fields))
-        span = np.vstack([np.hstack([theta_range, np.tile(base, (len(theta_range), 1))]), points])
-        sim = RailSimulator(fine_model, fit_data, spec_m, span, dt_s=dt_s, float64=True)
-        r = scaled_residuals(sim)[0](points / spec_m.scale)
-        centre = np.concatenate([r[0], residuals[r.shape[1]:]])  # a prior's rows do not move
-        _, shifts = material_shift_covariance(jacobian, centre, r[1:])
-        saved = {"fields": fields, "shifts": shifts.tolist()}
-        if state is not None:
-            state[key] = saved
-    shifts = np.asarray(saved["shifts"], float)
-    scale = spec.scale
-    return shifts.T @ shifts, {f: dict(zip(spec.names, map(float, s * scale))) for f, s in zip(saved["fields"], shifts)}
-
-
 def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.ndarray, theta_range: np.ndarray, *,
                       prior, prior_weight: float, iterations: int, compare: bool, state: ResumeState | None,
                       progress: bool, material_std: dict[str, float] | None = None) -> FineResult:
@@ -445,9 +371,11 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
         candidates: (C, 3) starts for the fine stage, the coarse optimum first (its step is
             converged at that point and the coarse-vs-fine difference is taken from it).
         material_std: the stds (SI) of the fixed material the fit is conditioned on (the hysteresis
-            fit's); the std of θ then includes what they pass on (:func:`material_conditioning`).
+            fit's); the std of θ then includes what they pass on
+            (:func:`fitting.material_coupling.material_conditioning`).
     """
     from .friction import RailSimulator, scaled_residuals
+    from .material_coupling import material_conditioning
     from .spectra import SEGMENT_S, spectral_residuals
 
     spec = coarse_sim.spec
@@ -474,11 +402,11 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     r_finer = np.concatenate([r_finer, fd.residuals[r_finer.size:]])  # the prior's entries do not change
     shift = parameter_shift(fd.jacobian, fd.residuals, r_finer)
     short = remaining_step(fd.jacobian, fd.residuals)
-    conditioned = None if not material_std else material_conditioning(
+    coupling = None if not material_std else material_conditioning(
         fine_model, fit_data, spec, theta_range, fine.dt_s, theta, material_std, fd.jacobian, fd.residuals, state)
     std_z, _, parts = fit_std(fd.jacobian, fd.residuals, bins, corr, shift, runs=len(d.runs),
                               bins_per_run=d.weights.shape[1],
-                              conditioning=None if conditioned is None else conditioned[0])
+                              conditioning=None if coupling is None else coupling.covariance())
     std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
     all_fine = fine if len(data.runs) == len(fit_data.runs) else RailSimulator(fine_model, data, spec, theta_range,
                                                                                dt_s=fine.dt_s, float64=True)
@@ -515,9 +443,9 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                           "run_clustered": dict(zip(names, map(float, parts["run_clustered_std"] * scale))),
                           "finer_step_shift": dict(zip(names, map(float, shift * scale))),
                           "remaining_step": dict(zip(names, map(float, short * scale))),
-                          "material": None if conditioned is None else
+                          "material": None if coupling is None else
                           dict(zip(names, map(float, parts["conditioning_std"] * scale))),
-                          "material_shifts": None if conditioned is None else conditioned[1]},
+                          "material_shifts": None if coupling is None else coupling.shifts_si(names, scale)},
             "record_noise_dB": float(noise_db)}
     return FineResult(theta, std_z * scale, psd, info, table)
 

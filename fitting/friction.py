@@ -58,7 +58,7 @@ from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals
 
 MATERIAL_SCALE = {"p1_N_per_m": 1e4, "p2_N_per_m": 1e4, "p3_Ns_per_m": 1e4, "p4_per_m": 10.0, "p5_s_per_m": 10.0}
 """About 1 % of each Zener_M parameter of a plastic chain (SI): their scale where a spectral simulation
-varies them (:func:`fitting.fidelity.material_conditioning`)."""
+varies them (:func:`fitting.material_coupling.material_conditioning`)."""
 
 PARAMETER_SCALE = {"mu0": 0.02, "G_s_per_m": 0.1, "H_m_per_N": 1e-4} | EFFECT_SCALE | MATERIAL_SCALE
 """Natural scale of every parameter a spectral simulation may vary (SI)."""
@@ -459,7 +459,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
     "before" errors are then the coarse model's at the friction.csv start, "after" the fine model's.
     Without it, the fit is the single-model one of earlier versions. ``material_std`` ({field of
     ZenerParams: std, SI}, the hysteresis fit's): the fine fit's std then includes what the material's
-    uncertainty passes on to the friction (:func:`fitting.fidelity.material_conditioning`).
+    uncertainty passes on to the friction (:func:`fitting.material_coupling.material_conditioning`).
 
     With ``state_dir``, each rail's progress is saved in
     ``state_dir/.friction_<rail>_state.json`` (:class:`jaxchain.resume.ResumeState`,

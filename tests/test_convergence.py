@@ -10,12 +10,12 @@ from fitting.fidelity import (
     broyden_descent,
     fine_start,
     fit_std,
-    material_shift_covariance,
     parameter_shift,
     remaining_step,
     run_clustered_covariance,
     statistics_std,
 )
+from fitting.material_coupling import material_shift_covariance
 from jaxchain import FrictionParams, build_model, load_params, load_rig
 from jaxchain.convergence import TOLERANCE, converged_time_step, record_statistics
 from jaxchain.params import ParameterSet

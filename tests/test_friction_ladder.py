@@ -12,7 +12,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fitting.fidelity import material_conditioning
 from fitting.friction import (
     ModelSpec,
     RailSimulator,
@@ -22,6 +21,7 @@ from fitting.friction import (
     scaled_residuals,
     start_grid,
 )
+from fitting.material_coupling import material_conditioning
 from fitting.virtual_rig import run_id, write_virtual_dataset
 from jaxchain import FrictionParams, build_model, load_dataset, load_params
 from jaxchain.params import ParameterSet
@@ -108,16 +108,15 @@ def test_material_conditioning_is_the_refit_shift_of_a_material_moved_by_its_std
     J, r = jac(z[None])[0], res(z[None])[0]
     std = {"p1_N_per_m": 0.02 * pset.material.p1_N_per_m, "p5_s_per_m": 0.2 * pset.material.p5_s_per_m,
            "p2_N_per_m": 0.0, "mu0": 0.01, "not_a_field": 1.0}
-    cov, shifts = material_conditioning(model, data, spec, span, sim.dt_s, theta, std, J, r, None)
-    assert set(shifts) == {"p1_N_per_m", "p5_s_per_m"}
+    coupling = material_conditioning(model, data, spec, span, sim.dt_s, theta, std, J, r, None)
+    assert coupling.fields == ("p1_N_per_m", "p5_s_per_m")
     expected = []
-    for field in shifts:
+    for field, got in zip(coupling.fields, coupling.shifts):
         moved = dataclasses.replace(spec, material=dataclasses.replace(
             pset.material, **{field: getattr(pset.material, field) + std[field]}))
         r_moved = scaled_residuals(RailSimulator(model, data, moved, span, dt_s=sim.dt_s, float64=True))[0](z[None])[0]
         expected.append(-np.linalg.pinv(J) @ (r_moved - r))
-        got = np.array([shifts[field][n] for n in spec.names]) / spec.scale
         np.testing.assert_allclose(got, expected[-1], rtol=1e-3, atol=1e-3 * np.abs(expected[-1]).max())
         assert np.abs(expected[-1]).max() > 1e-3  # the material moves the spectra, so the fit would move
-    np.testing.assert_allclose(cov, np.array(expected).T @ np.array(expected), rtol=1e-3, atol=1e-9)
+    np.testing.assert_allclose(coupling.covariance(), np.array(expected).T @ np.array(expected), rtol=1e-3, atol=1e-9)
     assert material_conditioning(model, data, spec, span, sim.dt_s, theta, {"mu0": 0.01}, J, r, None) is None
