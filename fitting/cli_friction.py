@@ -57,6 +57,9 @@ def register(sub) -> None:
                         "descent starts from the best of them")
     p.add_argument("--no-compare", action="store_true",
                    help="skip the comparison across models and steps at the fitted parameters")
+    p.add_argument("--joint-material", action="store_true",
+                   help="with --hysteresis-fit: fit the p's the friction is coupled to with it on the fine model, "
+                        "the hysteresis fit as their prior (default: held, their stds widen the friction's)")
     p.add_argument("--prior-weight", type=float, default=0.0, help="weight of friction.csv as a prior")
     p.add_argument("--restart", action="store_true",
                    help="discard the saved states in OUT and start over (a state of other inputs or settings "
@@ -90,6 +93,7 @@ def _run(args: argparse.Namespace) -> int:
                            fit_speed_from_m_s=args.fit_speed_from, prior_weight=args.prior_weight,
                            fine_model=fine, fine_iterations=args.fine_iterations, fine_starts=args.fine_starts,
                            compare=not args.no_compare, material_std=material_std,
+                           joint_material=args.joint_material,
                            state_dir=args.out, restart=args.restart)
     except StaleStateError as exc:
         print(f"jaxchain fit-friction: error: {exc}", file=sys.stderr)
@@ -111,6 +115,9 @@ def _run(args: argparse.Namespace) -> int:
             diff = ", ".join(f"{k} {v:+.3g}" for k, v in f["coarse_minus_fine"].items())
             print(f"  reported by {f['reporting_model']} ({f['step']['reason']}); coarse {f['coarse_model']} "
                   f"minus fine: {diff} (a difference, not the answer)")
+            for name, v in (f.get("joint_material") or {}).get("values", {}).items():
+                print(f"  fitted with the friction: {name} = {v['joint']:.6g} ± {v['joint_std']:.3g} "
+                      f"(hysteresis fit {v['hysteresis']:.6g} ± {v['std']:.3g}, the prior)")
     e = fit.spectral_error_db
     print(f"spectral error: {e['before']:.2f} dB with friction.csv, {e['after']:.2f} dB fitted; "
           f"wrote {args.out / 'friction_fit.json'}")

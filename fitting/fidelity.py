@@ -281,6 +281,8 @@ class FineResult:
         psd: the reporting model's PSD of every run of the rail at theta, (B, F).
         info: JSON-able: models, steps and why, the coarse-vs-fine difference, the std's parts.
         table: the fidelity comparison (:func:`fidelity_table`), or None.
+        material: the material parameters fitted with the friction (SI), and that ``psd`` was simulated
+            with (:func:`fitting.material_coupling.joint_material_descent`); empty where none was.
     """
 
     theta: np.ndarray
@@ -288,6 +290,7 @@ class FineResult:
     psd: np.ndarray
     info: dict
     table: pd.DataFrame | None
+    material: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
 def converged_step(fine_model, data, spec, theta, theta_range, state: ResumeState | None, key: str,
@@ -364,7 +367,8 @@ def fine_start(residuals, candidates_z: np.ndarray, state: ResumeState | None, k
 
 def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.ndarray, theta_range: np.ndarray, *,
                       prior, prior_weight: float, iterations: int, compare: bool, state: ResumeState | None,
-                      progress: bool, material_std: dict[str, float] | None = None) -> FineResult:
+                      progress: bool, material_std: dict[str, float] | None = None,
+                      joint_material: bool = False) -> FineResult:
     """Steady-sliding rail: descend on the fine model at its converged step from the best of ``candidates``.
 
     Args:
@@ -373,9 +377,11 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
         material_std: the stds (SI) of the fixed material the fit is conditioned on (the hysteresis
             fit's); the std of θ then includes what they pass on
             (:func:`fitting.material_coupling.material_conditioning`).
+        joint_material: then also fit the material parameters the friction is coupled to with it,
+            their hysteresis values and stds as the prior (:mod:`fitting.material_coupling`).
     """
     from .friction import RailSimulator, scaled_residuals
-    from .material_coupling import material_conditioning
+    from .material_coupling import joint_material_descent, material_conditioning
     from .spectra import SEGMENT_S, spectral_residuals
 
     spec = coarse_sim.spec
@@ -395,22 +401,38 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                          label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL,
                          std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION)
     theta = fd.z * scale
-    finer = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=fine.dt_s / 2, float64=True)
-    psd_finer = finer.spectra(theta)[0]
-    d = fit_data
-    r_finer = np.asarray(spectral_residuals(psd_finer, d.db, d.noise, d.weights), float).reshape(-1)
-    r_finer = np.concatenate([r_finer, fd.residuals[r_finer.size:]])  # the prior's entries do not change
-    shift = parameter_shift(fd.jacobian, fd.residuals, r_finer)
-    short = remaining_step(fd.jacobian, fd.residuals)
     coupling = None if not material_std else material_conditioning(
         fine_model, fit_data, spec, theta_range, fine.dt_s, theta, material_std, fd.jacobian, fd.residuals, state)
-    std_z, _, parts = fit_std(fd.jacobian, fd.residuals, bins, corr, shift, runs=len(d.runs),
-                              bins_per_run=d.weights.shape[1],
-                              conditioning=None if coupling is None else coupling.covariance())
+    own_std, _, own = fit_std(fd.jacobian, fd.residuals, bins, corr)
+    freed = coupling.coupled(own_std) if coupling is not None and joint_material else ()
+    rep_spec, rep_fd = spec, fd  # the unknowns reported: the friction, and the material fitted with it
+    if coupling is not None and freed:
+        rep_spec, _, rep_fd = joint_material_descent(
+            fine, coupling, freed, fd, own["s2"], prior=prior, prior_weight=prior_weight, theta_range=theta_range,
+            state=state, progress=progress, label=f"{label} · with {', '.join(freed)}",
+            std=lambda J, r: fit_std(J, r, bins, corr)[0])
+    k, rep_scale = len(names), rep_spec.scale
+    theta_all = rep_fd.z * rep_scale
+    theta = theta_all[:k]
+    span = theta_range if not freed else np.vstack(
+        [np.hstack([theta_range, np.tile(theta_all[k:], (len(theta_range), 1))]), theta_all[None]])
+    finer = RailSimulator(fine_model, fit_data, rep_spec, span, dt_s=fine.dt_s / 2, float64=True)
+    psd_finer = finer.spectra(theta_all)[0]
+    d = fit_data
+    r_finer = np.asarray(spectral_residuals(psd_finer, d.db, d.noise, d.weights), float).reshape(-1)
+    r_finer = np.concatenate([r_finer, rep_fd.residuals[r_finer.size:]])  # the prior's entries do not change
+    shift = parameter_shift(rep_fd.jacobian, rep_fd.residuals, r_finer)
+    short = remaining_step(rep_fd.jacobian, rep_fd.residuals)
+    conditioning = None  # what the material held fixed passes on, in the reported unknowns
+    if coupling is not None:
+        conditioning = np.zeros((theta_all.size, theta_all.size))
+        conditioning[:k, :k] = coupling.covariance([f for f in coupling.fields if f not in freed])
+    std_z, _, parts = fit_std(rep_fd.jacobian, rep_fd.residuals, bins, corr, shift, runs=len(d.runs),
+                              bins_per_run=d.weights.shape[1], conditioning=conditioning)
     std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
-    all_fine = fine if len(data.runs) == len(fit_data.runs) else RailSimulator(fine_model, data, spec, theta_range,
-                                                                               dt_s=fine.dt_s, float64=True)
-    psd = all_fine.spectra(theta)[0]
+    all_fine = RailSimulator(fine_model, data, rep_spec, span, dt_s=fine.dt_s, float64=True) if (
+        freed or len(data.runs) != len(fit_data.runs)) else fine
+    psd = all_fine.spectra(theta_all)[0]
     table = None
     noise_db = 10 / np.log(10) / np.sqrt(s_eff)
     if compare:
@@ -420,8 +442,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
             if m is fine_model:
                 rows[reporting] = psd
             else:
-                sim = RailSimulator(m, data, spec, theta_range)
-                rows[_label(m, sim.dt_s)] = sim.spectra(theta[None])[0]
+                sim = RailSimulator(m, data, rep_spec, span)
+                rows[_label(m, sim.dt_s)] = sim.spectra(theta_all[None])[0]
         keep = np.array([r in fit_data.runs for r in data.runs])
         halved = fidelity_table(data.rail, [r.run_id for r in fit_data.runs], d.frequency_Hz, d.noise, d.psd,
                                 reporting, {reporting: psd[keep], _label(fine_model, finer.dt_s): psd_finer},
@@ -439,15 +461,23 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
             "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
             "std_parts": {"residual_variance_per_dof": parts["s2"], "effective_bins": parts["n_eff"],
                           "bin_correlation_factor": corr, "effective_segments": s_eff,
-                          "gauss_newton": dict(zip(names, map(float, parts["gauss_newton_std"] * scale))),
-                          "run_clustered": dict(zip(names, map(float, parts["run_clustered_std"] * scale))),
-                          "finer_step_shift": dict(zip(names, map(float, shift * scale))),
-                          "remaining_step": dict(zip(names, map(float, short * scale))),
+                          **{key: dict(zip(rep_spec.names, map(float, x * rep_scale))) for key, x in (
+                              ("gauss_newton", parts["gauss_newton_std"]),
+                              ("run_clustered", parts["run_clustered_std"]),
+                              ("finer_step_shift", shift), ("remaining_step", short))},
                           "material": None if coupling is None else
-                          dict(zip(names, map(float, parts["conditioning_std"] * scale))),
+                          dict(zip(names, map(float, parts["conditioning_std"][:k] * scale))),
                           "material_shifts": None if coupling is None else coupling.shifts_si(names, scale)},
             "record_noise_dB": float(noise_db)}
-    return FineResult(theta, std_z * scale, psd, info, table)
+    material = dict(zip(freed, map(float, theta_all[k:])))
+    if coupling is not None and freed:
+        info["joint_material"] = {
+            "fields": list(freed), "iterations": rep_fd.iterations, "jacobians": rep_fd.jacobians,
+            "cost": rep_fd.cost, "held_material_fit": dict(zip(names, map(float, fd.z * scale))),
+            "values": {f: {"hysteresis": float(coupling.values[coupling.fields.index(f)]), "joint": material[f],
+                           "std": float(coupling.std[coupling.fields.index(f)]), "joint_std": float(sd)}
+                       for f, sd in zip(freed, std_z[k:] * rep_scale[k:])}}
+    return FineResult(theta, std_z[:k] * scale, psd, info, table, material)
 
 
 def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coarse_std: np.ndarray,

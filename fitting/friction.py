@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import time
 from pathlib import Path
 
@@ -320,23 +319,25 @@ def scaled_spectral_residuals(sim: RailSimulator, z):
     return spectral_residuals(psd, d.db[None], d.noise[None, :, None], d.weights[None]).reshape(z.shape[0], -1)
 
 
-def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight: float = 0.0,
+def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight=0.0,
                      step: float = JACOBIAN_STEP):
     """(residuals, Jacobian) of the scaled unknowns z = θ/scale, host functions in float64 NumPy.
 
     residuals: z (C, k) → weighted dB spectral residuals of every run (C, R) (R = runs × bins, then the
-    prior's k entries if ``prior_weight`` > 0); Jacobian: z (C, k) → (C, R, k), central differences
-    with ``step`` (:data:`JACOBIAN_STEP`) in every unknown, the 2k·C points in one simulation,
-    non-finite entries 0.
+    prior's k entries √w·(z − prior/scale) if any weight ``prior_weight`` (a number, or one per
+    unknown (k,)) is > 0); Jacobian: z (C, k) → (C, R, k), central differences with ``step``
+    (:data:`JACOBIAN_STEP`) in every unknown, the 2k·C points in one simulation, non-finite entries 0.
     """
     scale = sim.spec.scale
     k = len(scale)
-    prior_z = None if prior is None or prior_weight <= 0 else jnp.asarray(prior / scale)
+    weight = np.broadcast_to(np.asarray(prior_weight, float), (k,))
+    prior_z = None if prior is None or not np.any(weight > 0) else jnp.asarray(prior / scale)
+    root_w = jnp.asarray(np.sqrt(np.clip(weight, 0, None)))
 
     def resid(z):  # (C, k) → (C, R)
         r = scaled_spectral_residuals(sim, z)
         if prior_z is not None:
-            r = jnp.concatenate([r, math.sqrt(prior_weight) * (z - prior_z[None])], axis=1)
+            r = jnp.concatenate([r, root_w[None].astype(z.dtype) * (z - prior_z[None])], axis=1)
         return r
 
     resid_j = jax.jit(resid)
@@ -434,7 +435,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                  prior_weight: float = 0.0, grid_points: int = 5, grid_rounds: int = 3,
                  effects: frozenset[str] = frozenset(), effect_params: EffectParams = EffectParams(),
                  fine_model: ChainModel | None = None, fine_iterations: int = 12, fine_starts: int = 3,
-                 compare: bool = True, material_std: dict[str, float] | None = None,
+                 compare: bool = True, material_std: dict[str, float] | None = None, joint_material: bool = False,
                  state_dir: Path | None = None, restart: bool = False, progress: bool = True) -> FrictionFit:
     """Fit μ0, G, H of every rail (or ``rails``) to the rail's runs.
 
@@ -459,7 +460,9 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
     "before" errors are then the coarse model's at the friction.csv start, "after" the fine model's.
     Without it, the fit is the single-model one of earlier versions. ``material_std`` ({field of
     ZenerParams: std, SI}, the hysteresis fit's): the fine fit's std then includes what the material's
-    uncertainty passes on to the friction (:func:`fitting.material_coupling.material_conditioning`).
+    uncertainty passes on to the friction (:func:`fitting.material_coupling.material_conditioning`), and
+    with ``joint_material`` the material parameters the friction is coupled to are fitted with it,
+    their stds as the prior (:mod:`fitting.material_coupling`; ``rails[rail]["material"]``).
 
     With ``state_dir``, each rail's progress is saved in
     ``state_dir/.friction_<rail>_state.json`` (:class:`jaxchain.resume.ResumeState`,
@@ -481,7 +484,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
     if fine_model is not None:
         settings |= {"fine_segments": fine_model.segments, "fine_iterations": fine_iterations,
                      "fine_starts": fine_starts, "compare": compare}
-        if material_std:
+        if material_std:  # not joint_material: the joint descent keeps its own state, after the others
             settings["material_std"] = material_std
     coarse = "" if fine_model is None else f" · coarse K={model.segment_links}"
     for rail in rails:
@@ -519,7 +522,8 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                 candidates = np.concatenate([theta[None], np.asarray(others)[:fine_starts]])
                 fine = fine_gradient_fit(sim, fine_model, data, fit_data, candidates, theta_range, prior=start,
                                          prior_weight=prior_weight, iterations=fine_iterations, compare=compare,
-                                         state=state, progress=progress, material_std=material_std)
+                                         state=state, progress=progress, material_std=material_std,
+                                         joint_material=joint_material)
                 method += f", then Broyden updates on the fine model {fine.info['reporting_model']}"
         if fit_data is not data:
             sim = RailSimulator(model, data, spec, theta_range)
@@ -542,6 +546,8 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
             "start": {k: float(v) for k, v in zip(keys, start)}, "fitted_runs": [r.run_id for r in fit_data.runs]}
         if fine is not None:
             out_rails[rail]["fidelity"] = fine.info
+            if fine.material:
+                out_rails[rail]["material"] = fine.material
         seconds[rail] = time.perf_counter() - t0
     rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
     return FrictionFit(out_rails, {"before": rms(before_all), "after": rms(after_all)}, per_run, spectra, seconds,

@@ -1,10 +1,16 @@
-"""What the uncertainty of the material the friction fit holds fixed passes on to the friction.
+"""The friction fit's coupling to the material it holds fixed: what its uncertainty passes on, and a joint step.
 
-The spectral fit holds p1–p5 at the hysteresis fit's values m̂, which are uncertain: a two-step
-estimate, whose second step inherits (∂θ̂/∂m) Σ_m (∂θ̂/∂m)ᵀ (Murphy & Topel 1985). The fine
-residuals with each material parameter moved by its std give the shift a refit would make
-(:func:`material_conditioning`, :func:`material_shift_covariance`). On rig-baseline rail A,
-p3 + 1σ (0.15 %) moved H by 3.3·10⁻⁵ m/N against its spectral std of 1.6·10⁻⁵ (docs/friction.md).
+The spectral fit holds p1–p5 at the hysteresis fit's values m̂, which are uncertain. Two things follow:
+
+1. **Conditioning** (:func:`material_conditioning`). A two-step estimate inherits
+   (∂θ̂/∂m) Σ_m (∂θ̂/∂m)ᵀ (Murphy & Topel 1985): the fine residuals with each material parameter
+   moved by its std give the shift a refit would make (:func:`material_shift_covariance`).
+2. **A joint descent** (:func:`joint_material_descent`, opt-in: ``fit-friction --joint-material``).
+   Where a material parameter's std moves the friction by more than :data:`COUPLED_FRACTION` of the
+   friction's own std, the spectra carry information about it that the hysteresis test lacks: it
+   is fitted with the friction, its hysteresis value and std as a Gaussian prior.
+
+On rig-baseline rail A, p3 + 1σ (0.15 %) moved H by 3.3·10⁻⁵ m/N against its std 1.6·10⁻⁵ (docs/friction.md).
 """
 
 from __future__ import annotations
@@ -14,6 +20,14 @@ import dataclasses
 import numpy as np
 
 from jaxchain.resume import ResumeState
+
+COUPLED_FRACTION = 0.5
+"""A material parameter is fitted with the friction when its std moves some friction unknown by
+more than this fraction of that unknown's own std (from the spectra alone)."""
+
+JOINT_ITERATIONS = 10
+"""Iterations of the joint descent: Broyden updates, from the friction's and the conditioning's secants
+at first and fresh central differences every :data:`fitting.fidelity.FINE_REFRESH` updates after."""
 
 
 def material_shift_covariance(jacobian: np.ndarray, residuals: np.ndarray,
@@ -46,17 +60,25 @@ class MaterialCoupling:
     Attributes:
         fields: the material parameters (fields of ZenerParams or EffectParams), (m,).
         values: their fixed values and std: their standard deviations, SI, (m,).
+        columns: ∂r/∂(m/scale) over +σ, the secants of the spectral residuals, (R', m).
         shifts: the refit's move of the scaled unknowns for each moved by its std, (m, k).
     """
 
     fields: tuple[str, ...]
     values: np.ndarray
     std: np.ndarray
+    columns: np.ndarray
     shifts: np.ndarray
 
-    def covariance(self) -> np.ndarray:
-        """Σ_j s_j s_jᵀ, (k, k) in the scaled unknowns."""
-        return self.shifts.T @ self.shifts
+    def covariance(self, keep=None) -> np.ndarray:
+        """Σ_j s_j s_jᵀ over the fields ``keep`` (default all), (k, k) in the scaled unknowns."""
+        s = self.shifts if keep is None else self.shifts[[self.fields.index(f) for f in keep]]
+        return s.T @ s
+
+    def coupled(self, own_std: np.ndarray) -> tuple[str, ...]:
+        """The fields whose std moves some unknown by more than :data:`COUPLED_FRACTION` of ``own_std`` (k,)."""
+        ratio = np.abs(self.shifts) / np.where(own_std > 0, own_std, np.inf)[None]
+        return tuple(f for f, r in zip(self.fields, ratio) if np.max(r) > COUPLED_FRACTION)
 
     def shifts_si(self, names, scale: np.ndarray) -> dict[str, dict[str, float]]:
         """{field: {unknown: its shift, SI}}."""
@@ -105,7 +127,73 @@ def material_conditioning(fine_model, fit_data, spec, theta_range: np.ndarray, d
         r = scaled_residuals(sim)[0](points / spec_m.scale)
         centre = np.concatenate([r[0], residuals[r.shape[1]:]])  # a prior's rows do not move
         _, shifts = material_shift_covariance(jacobian, centre, r[1:])
-        saved = {"fields": list(fields), "shifts": shifts.tolist()}
+        step_z = std / spec_m.scale[theta.size:]
+        saved = {"fields": list(fields), "shifts": shifts.tolist(), "columns": ((r[1:] - r[0]).T / step_z).tolist()}
         if state is not None:
             state[key] = saved
-    return MaterialCoupling(tuple(saved["fields"]), values, std, np.asarray(saved["shifts"], float))
+    return MaterialCoupling(tuple(saved["fields"]), values, std, np.asarray(saved["columns"], float),
+                            np.asarray(saved["shifts"], float))
+
+
+def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[str, ...], descent, s2: float, *,
+                           prior: np.ndarray | None, prior_weight: float, theta_range: np.ndarray,
+                           state: ResumeState | None, progress: bool, label: str, std):
+    """Descend on the friction and the ``freed`` material parameters together, from the friction fit's end.
+
+    The cost is the spectral one plus the material's prior s²·Σ((m − m̂)/σ)², with s² the spectral
+    misfit per effective degree of freedom: in the spectra's units, the hysteresis fit's estimate and
+    std as a Gaussian prior.  The first Jacobian is the friction descent's with the conditioning's
+    secants beside it; Broyden updates (:func:`fitting.fidelity.broyden_descent`) and fresh central
+    differences of all the joint unknowns every :data:`fitting.fidelity.FINE_REFRESH` updates follow
+    (on a virtual rig the secants alone, 4 iterations, stopped at twice the data's own cost).
+
+    Args:
+        fine_sim: the friction fit's fine RailSimulator.
+        coupling: its :func:`material_conditioning` at the descent's end.
+        freed: the fields to fit (:meth:`MaterialCoupling.coupled`).
+        descent: the friction fit's :class:`fitting.fidelity.FineDescent`.
+        s2: its spectral misfit per effective degree of freedom.
+        prior: the friction fit's own prior on the friction, if any.
+        prior_weight: its weight.
+        theta_range: the friction's range (C, k) the fit's step is stable for.
+        state: where the descent's progress is kept (key ``joint_material``).
+        progress: show a progress bar.
+        label: its label.
+        std: (J, r) → the std of the joint scaled unknowns, the descent's stopping rule.
+
+    Returns:
+        (the joint spec — the friction fit's names and the freed fields, whose prior centre is the
+        spec's own material —, its fine RailSimulator, the joint descent's
+        :class:`fitting.fidelity.FineDescent`).
+    """
+    from .fidelity import FINE_COST_RTOL, FINE_REFRESH, FINE_STD_FRACTION, broyden_descent
+    from .friction import RailSimulator, scaled_residuals
+
+    spec = fine_sim.spec
+    k, idx = len(spec.names), [coupling.fields.index(f) for f in freed]
+    spec_j = dataclasses.replace(spec, names=tuple(spec.names) + freed)
+    scale = spec_j.scale
+    values, sigma_z = coupling.values[idx], coupling.std[idx] / scale[k:]
+    centre = np.concatenate([np.zeros(k) if prior is None else np.asarray(prior, float), values])
+    weight = np.concatenate([np.full(k, prior_weight if prior is not None else 0.0), s2 / sigma_z**2])
+    span = np.hstack([theta_range, np.tile(values, (len(theta_range), 1))])
+    span = np.vstack([span, np.concatenate([descent.z * scale[:k], values + 3 * coupling.std[idx]])[None],
+                      np.concatenate([descent.z * scale[:k], values - 3 * coupling.std[idx]])[None]])
+    sim = RailSimulator(fine_sim.model, fine_sim.data, spec_j, span, dt_s=fine_sim.dt_s, float64=True)
+    res, jac = scaled_residuals(sim, centre, weight)
+    spectral = coupling.columns.shape[0]
+    J0 = np.vstack([np.hstack([descent.jacobian[:spectral], coupling.columns[:, idx]]),
+                    np.diag(np.sqrt(weight))])
+    z0 = np.concatenate([descent.z, values / scale[k:]])
+    first = [True]
+
+    def jacobian(z):  # the secants at the start, fresh central differences after
+        if first[0]:
+            first[0] = False
+            return J0[None]
+        return jac(z)
+
+    fd = broyden_descent(res, jacobian, z0, iterations=JOINT_ITERATIONS, state=state, key="joint_material",
+                         progress=progress, label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL, std=std,
+                         std_fraction=FINE_STD_FRACTION)
+    return spec_j, sim, fd

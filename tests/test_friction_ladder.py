@@ -120,3 +120,38 @@ def test_material_conditioning_is_the_refit_shift_of_a_material_moved_by_its_std
         assert np.abs(expected[-1]).max() > 1e-3  # the material moves the spectra, so the fit would move
     np.testing.assert_allclose(coupling.covariance(), np.array(expected).T @ np.array(expected), rtol=1e-3, atol=1e-9)
     assert material_conditioning(model, data, spec, span, sim.dt_s, theta, {"mu0": 0.01}, J, r, None) is None
+
+
+ZENER_FIELDS = ("p1_N_per_m", "p2_N_per_m", "p3_Ns_per_m", "p4_per_m", "p5_s_per_m")
+
+
+def test_joint_material_descent_corrects_a_material_off_by_its_std_and_the_friction_with_it(finer_data, tmp_path):
+    """The material handed to the fit is 1.5 stds (stds 1 %) off the one that made the data: with it
+    held, the friction takes up the difference; fitted jointly, the coupled p's move towards the data's
+    material and the friction towards the truth. The std of the friction still holds what the held
+    p's pass on."""
+    ds, pset, truth, _ = finer_data
+    std = {f: 0.01 * getattr(pset.material, f) for f in ZENER_FIELDS}
+    off = dataclasses.replace(pset.material, **{f: getattr(pset.material, f) + 1.5 * s for f, s in std.items()})
+    fit = fit_friction(ds, off, pset.drive, build_model(ds.rig, 10), rails=["A"], run_in_s=5.0, starts=3,
+                       iterations=3, fine_model=build_model(ds.rig, 1), compare=False, material_std=std,
+                       joint_material=True, state_dir=tmp_path, progress=False)
+    r = fit.rails["A"]
+    joint, parts = r["fidelity"]["joint_material"], r["fidelity"]["std_parts"]
+    assert joint["fields"] and set(r["material"]) == set(joint["fields"])
+    assert joint["cost"] < r["fidelity"]["fine_cost"]
+
+    def material_distance(value):  # Σ((m − m_data)/σ)² over the fitted fields
+        return sum(((value(f) - getattr(pset.material, f)) / std[f]) ** 2 for f in joint["fields"])
+
+    assert material_distance(r["material"].get) < 0.6 * material_distance(lambda f: getattr(off, f))
+    names = list(TOLERANCE)
+
+    def friction_error(theta):  # Σ(error / issue 13's tolerance)²
+        return sum(((theta[n] - getattr(truth, n)) / (TOLERANCE[n] * getattr(truth, n))) ** 2 for n in names)
+
+    assert friction_error(r) < 0.6 * friction_error(joint["held_material_fit"])
+    assert set(parts["material_shifts"]) == set(ZENER_FIELDS)
+    held = [f for f in ZENER_FIELDS if f not in joint["fields"]]  # their shifts make std_parts["material"]
+    for name, sd in parts["material"].items():
+        np.testing.assert_allclose(sd, np.sqrt(sum(parts["material_shifts"][f][name] ** 2 for f in held)), rtol=1e-9)
