@@ -57,9 +57,9 @@ def register(sub) -> None:
                         "descent starts from the best of them")
     p.add_argument("--no-compare", action="store_true",
                    help="skip the comparison across models and steps at the fitted parameters")
-    p.add_argument("--joint-material", action="store_true",
-                   help="with --hysteresis-fit: fit the p's the friction is coupled to with it on the fine model, "
-                        "the hysteresis fit as their prior (default: held, their stds widen the friction's)")
+    p.add_argument("--no-joint-material", action="store_true",
+                   help="with --hysteresis-fit: hold p1–p5 at its values (their stds still widen the friction's) "
+                        "instead of fitting those the friction is coupled to with it, the hysteresis fit as prior")
     p.add_argument("--prior-weight", type=float, default=0.0, help="weight of friction.csv as a prior")
     p.add_argument("--restart", action="store_true",
                    help="discard the saved states in OUT and start over (a state of other inputs or settings "
@@ -93,7 +93,7 @@ def _run(args: argparse.Namespace) -> int:
                            fit_speed_from_m_s=args.fit_speed_from, prior_weight=args.prior_weight,
                            fine_model=fine, fine_iterations=args.fine_iterations, fine_starts=args.fine_starts,
                            compare=not args.no_compare, material_std=material_std,
-                           joint_material=args.joint_material,
+                           joint_material=not args.no_joint_material,
                            state_dir=args.out, restart=args.restart)
     except StaleStateError as exc:
         print(f"jaxchain fit-friction: error: {exc}", file=sys.stderr)

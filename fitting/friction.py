@@ -435,7 +435,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
                  prior_weight: float = 0.0, grid_points: int = 5, grid_rounds: int = 3,
                  effects: frozenset[str] = frozenset(), effect_params: EffectParams = EffectParams(),
                  fine_model: ChainModel | None = None, fine_iterations: int = 12, fine_starts: int = 3,
-                 compare: bool = True, material_std: dict[str, float] | None = None, joint_material: bool = False,
+                 compare: bool = True, material_std: dict[str, float] | None = None, joint_material: bool = True,
                  state_dir: Path | None = None, restart: bool = False, progress: bool = True) -> FrictionFit:
     """Fit μ0, G, H of every rail (or ``rails``) to the rail's runs.
 

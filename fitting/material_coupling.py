@@ -5,7 +5,7 @@ The spectral fit holds p1–p5 at the hysteresis fit's values m̂, which are unc
 1. **Conditioning** (:func:`material_conditioning`). A two-step estimate inherits
    (∂θ̂/∂m) Σ_m (∂θ̂/∂m)ᵀ (Murphy & Topel 1985): the fine residuals with each material parameter
    moved by its std give the shift a refit would make (:func:`material_shift_covariance`).
-2. **A joint descent** (:func:`joint_material_descent`, opt-in: ``fit-friction --joint-material``).
+2. **A joint descent** (:func:`joint_material_descent`; ``fit-friction --no-joint-material`` holds p1–p5).
    Where a material parameter's std moves the friction by more than :data:`COUPLED_FRACTION` of the
    friction's own std, the spectra carry information about it that the hysteresis test lacks: it
    is fitted with the friction, its hysteresis value and std as a Gaussian prior.
