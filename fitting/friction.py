@@ -461,7 +461,7 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
     Without it, the fit is the single-model one of earlier versions. ``material_std`` ({field of
     ZenerParams: std, SI}, the hysteresis fit's): the fine fit's std then includes what the material's
     uncertainty passes on to the friction (:func:`fitting.material_coupling.material_conditioning`), and
-    with ``joint_material`` the material parameters the friction is coupled to are fitted with it,
+    with ``joint_material`` (the default) the material parameters the friction is coupled to are fitted with it,
     their stds as the prior (:mod:`fitting.material_coupling`; ``rails[rail]["material"]``).
 
     With ``state_dir``, each rail's progress is saved in

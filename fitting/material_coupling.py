@@ -1,4 +1,4 @@
-"""The friction fit's coupling to the material it holds fixed: what its uncertainty passes on, and a joint step.
+"""The friction fit's coupling to the material it holds fixed: what its uncertainty passes on, and a joint descent.
 
 The spectral fit holds p1–p5 at the hysteresis fit's values m̂, which are uncertain. Two things follow:
 
