@@ -407,7 +407,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     freed = coupling.coupled(own_std) if coupling is not None and joint_material else ()
     rep_spec, rep_fd = spec, fd  # the unknowns reported: the friction, and the material fitted with it
     if coupling is not None and freed:
-        rep_spec, _, rep_fd = joint_material_descent(
+        rep_spec, rep_fd = joint_material_descent(
             fine, coupling, freed, fd, own["s2"], prior=prior, prior_weight=prior_weight, theta_range=theta_range,
             state=state, progress=progress, label=f"{label} · with {', '.join(freed)}",
             std=lambda J, r: fit_std(J, r, bins, corr)[0])

@@ -163,8 +163,7 @@ def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[st
 
     Returns:
         (the joint spec — the friction fit's names and the freed fields, whose prior centre is the
-        spec's own material —, its fine RailSimulator, the joint descent's
-        :class:`fitting.fidelity.FineDescent`).
+        spec's own material —, the joint descent's :class:`fitting.fidelity.FineDescent`).
     """
     from .fidelity import FINE_COST_RTOL, FINE_REFRESH, FINE_STD_FRACTION, broyden_descent
     from .friction import RailSimulator, scaled_residuals
@@ -185,7 +184,7 @@ def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[st
     J0 = np.vstack([np.hstack([descent.jacobian[:spectral], coupling.columns[:, idx]]),
                     np.diag(np.sqrt(weight))])
     z0 = np.concatenate([descent.z, values / scale[k:]])
-    first = [True]
+    first = [state is None or state.get("joint_material") is None]  # a resumed descent has its own J
 
     def jacobian(z):  # the secants at the start, fresh central differences after
         if first[0]:
@@ -196,4 +195,4 @@ def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[st
     fd = broyden_descent(res, jacobian, z0, iterations=JOINT_ITERATIONS, state=state, key="joint_material",
                          progress=progress, label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL, std=std,
                          std_fraction=FINE_STD_FRACTION)
-    return spec_j, sim, fd
+    return spec_j, fd
