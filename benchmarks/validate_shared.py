@@ -59,6 +59,18 @@ def _run(argv: list[str], log) -> float:
     return time.perf_counter() - t0
 
 
+def joint_material_rows(ds: str, command: str, prefix: str, joint: dict | None, truth_material: dict,
+                        seconds) -> list[dict]:
+    """Rows of the p1–p5 a fit took with the friction (``fidelity.joint_material`` of a rail: SI fields,
+    value and std), against the truth in the paper's units (N/mm, …: SI / 1000)."""
+    rows = []
+    for field, v in (joint or {}).get("values", {}).items():
+        key = field.split("_")[0]
+        rows.append(_row(ds, command, f"{prefix}{key}", truth_material[MATERIAL_SI[key]], v["joint"] / 1e3,
+                         v["joint_std"] / 1e3, seconds))
+    return rows
+
+
 def _row(ds, command, name, truth, fit, std=None, seconds=None) -> dict:
     err = (fit - truth) / truth if truth not in (None, 0) and fit is not None else None
     covered = (abs(fit - truth) <= 2 * std) if std is not None and fit is not None and truth is not None else None
@@ -104,15 +116,20 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                     for k in ("mu0", "G_s_per_m", "H_m_per_N"):
                         rows.append(_row(ds, "fit-friction", f"{rail}.{k}", truth["friction"][rail][k], r[k],
                                          r.get("std", {}).get(k), times.get(f"{ds}/fit-friction")))
+                    rows += joint_material_rows(ds, "fit-friction", f"{rail}.", r["fidelity"].get("joint_material"),
+                                                truth["material"], times.get(f"{ds}/fit-friction"))
                 rows += truth_error_rows(ds_dir, doc, o / "friction" / "truth_errors.json")
             report = o / "close_loop" / "report.json"
             if report.exists():
                 rep = json.loads(report.read_text())
                 sec = times.get(f"{ds}/close-loop")
                 fitted = rep.get("fitted", {})
+                joint = {k: v for i in rep.get("faithful_fit", {}).values()
+                         for k, v in (i.get("joint_material") or {}).get("values", {}).items()}
                 for k, tk in MATERIAL_SI.items():
-                    if k in fitted.get("material", {}):
-                        rows.append(_row(ds, "close-loop", k, truth["material"][tk], fitted["material"][k], None, sec))
+                    if tk in fitted.get("material", {}) and not any(f.startswith(f"{k}_") for f in joint):
+                        rows.append(_row(ds, "close-loop", k, truth["material"][tk], fitted["material"][tk], None, sec))
+                rows += joint_material_rows(ds, "close-loop", "", {"values": joint}, truth["material"], sec)
                 sigma2 = fitted.get("friction_pm_2sigma", {})  # the faithful fit's, where it ran
                 for rail, f in fitted.get("friction", {}).items():
                     for k in ("mu0", "G_s_per_m", "H_m_per_N"):

@@ -34,6 +34,9 @@ def register(sub) -> None:
     p.add_argument("--no-faithful-fit", action="store_true",
                    help="report the reduced model's fit (skip the final refit of friction and effects on the "
                         "faithful model)")
+    p.add_argument("--no-joint-material", action="store_true",
+                   help="in the faithful fit, hold p1–p5 at the hysteresis fit (their stds still widen the "
+                        "friction's) instead of fitting those the friction is coupled to with it")
     p.add_argument("--truth", type=Path, default=None,
                    help="truth.toml of the dataset (hidden.toml beside it is read too), or their folder: the "
                         "report then gives each run's error of the truth itself")
@@ -64,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
                               effect_iterations=args.effect_iterations, max_effects=args.max_effects,
                               line_strength_db=args.line_strength,
                               faithful_segment_links=args.faithful_segment_links,
-                              faithful_fit=not args.no_faithful_fit)
+                              faithful_fit=not args.no_faithful_fit, joint_material=not args.no_joint_material)
     args.out.mkdir(parents=True, exist_ok=True)
     state = args.out / ".close_loop_state.json"
     if state.exists() and not args.restart:

@@ -121,6 +121,11 @@ class CloseLoopConfig:
     model (:mod:`fitting.close_loop_faithful`): the reported ``fitted`` are its values."""
     faithful_iterations: int = 6
     """Broyden iterations of the faithful fit after its one central-difference Jacobian."""
+    joint_material: bool = True
+    """In the faithful fit, where the material was fitted to hysteresis tests: fit the p1–p5 the lead
+    rail's friction is coupled to with it, the material fit as their prior
+    (:mod:`fitting.material_coupling`); the reported ``material`` is then that fit's. False: hold p1–p5
+    (their stds still widen the friction's)."""
 
 
 def _psd_and_errors(model: ChainModel, data: RailRuns, spec: ModelSpec, stick_slip: bool = False,
@@ -391,7 +396,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                                    iterations=cfg.faithful_iterations, fit_speed_from_m_s=cfg.fit_speed_from_m_s,
                                    state_dir=state_dir, fingerprint=options, restart=restart, progress=progress,
                                    coarse_refit=bool(fitted_effect_names(decisions) or fixed),
-                                   material_std=material_std, log=log).to_json()
+                                   material_std=material_std, joint_material=cfg.joint_material,
+                                   log=log).to_json()
             for r, info in saved["info"].items():
                 ids = {run.run_id for run in data[r].runs}
                 info["masked_fixed_lines"] = [[run, f] for run, f in fixed if run in ids]
@@ -405,6 +411,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
             faithful.know(data[r], current, refit.psd[r])
         evals = evaluate(current)  # the reduced model at the faithful values: its lines, checked below
         report.faithful_fit = refit.info
+        report.fitted["material"] = {k: float(v) for k, v in current.material.to_paper_units().items()}
         record_faithful_effects(report, refit.info)
         record_errors(report.final, final, steady)
         truth_model = (faithful.model, {r: refit.info[r]["dt_s"] for r in rails})

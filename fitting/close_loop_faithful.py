@@ -9,8 +9,10 @@ refitted on the faithful model (``faithful_segment_links``, the full chain by de
 
 * the steady rail with most fitted runs: its μ0, G, H **jointly with the accepted run effects' fitted
   parameters** (the amplitudes they trade off against), one central-difference Jacobian then Broyden
-  updates (:func:`fitting.fidelity.fine_gradient_fit`); the effects are of the drive and the chain,
-  shared by the rails, so the other rails hold them;
+  updates (:func:`fitting.fidelity.fine_gradient_fit`), and, with ``joint_material``, the p1–p5 its
+  friction is coupled to, their material fit as the prior (:mod:`fitting.material_coupling`); the
+  effects and the material are of the drive and the chain, shared by the rails, so the other rails
+  hold them at this rail's fit (and take the joint fit's stds of the material for their conditioning);
 * the other steady rails: μ0, G, H alone, the same way;
 * stick–slip rails: μ0, G by the coarse grid corrected to the faithful model's band statistics
   (:func:`fitting.fidelity.fine_stick_slip_fit`).
@@ -31,7 +33,7 @@ import numpy as np
 
 from jaxchain.effects import REGISTRY
 from jaxchain.model import ChainModel
-from jaxchain.params import EffectParams, field_floats
+from jaxchain.params import EffectParams, ZenerParams, field_floats
 from jaxchain.resume import Fingerprint, ResumeState
 
 from .close_loop_candidates import RunModel
@@ -49,7 +51,8 @@ class FaithfulFit:
     """Result of :func:`faithful_refit`.
 
     Attributes:
-        model: the run model at the faithful fit (friction per rail, effect parameters).
+        model: the run model at the faithful fit (friction per rail, effect parameters, the material
+            where the lead rail fitted it jointly).
         psd: the faithful model's PSD (B, F) of every run of each rail at it.
         info: JSON-able, per rail: the unknowns, the values with std, the reduced model's values
             and the reduced-minus-faithful difference, the faithful model and step.
@@ -63,13 +66,15 @@ class FaithfulFit:
         """What the close loop's state keeps (with :meth:`from_json`, the same result)."""
         return {"friction": {r: list(v) for r, v in self.model.friction.items()},
                 "effect_params": field_floats(self.model.effect_params),
+                "material": field_floats(self.model.material),
                 "psd": {r: np.asarray(p).tolist() for r, p in self.psd.items()}, "info": self.info}
 
     @classmethod
     def from_json(cls, doc: dict, current: RunModel) -> FaithfulFit:
         """The fit saved by :meth:`to_json`, on the run model ``current`` it started from."""
         model = dataclasses.replace(current, friction={r: (v[0], v[1], v[2]) for r, v in doc["friction"].items()},
-                                    effect_params=EffectParams(**doc["effect_params"]))
+                                    effect_params=EffectParams(**doc["effect_params"]),
+                                    material=ZenerParams(**doc.get("material", field_floats(current.material))))
         return cls(model, {r: np.asarray(p) for r, p in doc["psd"].items()}, doc["info"])
 
 
@@ -90,7 +95,8 @@ def effect_rail(data: dict[str, RailRuns], steady: list[str], fit_speed_from_m_s
 def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRuns], steady: list[str],
                    current: RunModel, effect_names: tuple[str, ...], *, iterations: int, fit_speed_from_m_s: float,
                    state_dir: Path | None, fingerprint: dict, restart: bool, progress: bool, coarse_refit: bool = False,
-                   material_std: dict[str, float] | None = None, log=print) -> FaithfulFit:
+                   material_std: dict[str, float] | None = None, joint_material: bool = False,
+                   log=print) -> FaithfulFit:
     """Refit every rail on the faithful model ``fine`` from ``current`` (the reduced model's fit).
 
     Args:
@@ -105,6 +111,9 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
             (by its own cost) of that and the reduced model's values.
         material_std: the material fit's stds (SI); a steady rail's std then includes what they pass
             on to its parameters (:func:`fitting.material_coupling.material_conditioning`).
+        joint_material: on the lead rail (:func:`effect_rail`), also fit the p1–p5 its friction is coupled
+            to, ``material_std`` and the current material as their prior; the rails after it hold the
+            material at that fit, conditioned on its joint stds.
     """
     lead = effect_rail(data, steady, fit_speed_from_m_s)
     order = ([lead] if lead else []) + [r for r in sorted(data) if r != lead]
@@ -117,7 +126,9 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
                                 "rail": rail, "names": list(names), "start": theta_c.tolist(),
                                 "effects": sorted(model.effects), "effect_params": field_floats(model.effect_params),
                                 "fine_segments": fine.segments, "iterations": iterations,
-                                "coarse_refit": coarse_refit, "material_std": material_std}), restart=restart)
+                                "coarse_refit": coarse_refit, "material_std": material_std,
+                                "material": field_floats(model.material),
+                                "joint_material": joint_material and rail == lead}), restart=restart)
         spec = model.spec(rail, names)
         theta_range = np.stack([theta_c * 1.6, theta_c * 0.5])
         d = data[rail]
@@ -127,14 +138,19 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
         done = state.get("result")  # a rail finished before an interruption
         if done is None:
             res, runs = _fit_rail(coarse, fine, d, spec, theta_c, theta_range, rail in steady, iterations,
-                                  fit_speed_from_m_s, state, progress, coarse_refit, material_std)
-            done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(),
+                                  fit_speed_from_m_s, state, progress, coarse_refit, material_std,
+                                  joint_material and rail == lead)
+            done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(), "material": res.material,
                     "info": _rail_info(rail, names, theta_c, res, kind, runs)}
             state["result"] = done
             if not done["info"]["moved"]:
                 log(f"phase 5: rail {rail}: the faithful fit took no step from the K={coarse.segment_links} values "
                     f"(its Jacobian or grid found no descent); they are reported, and its std is not a real one")
         model = _with(model, rail, names, np.asarray(done["theta"]))
+        if done.get("material"):  # fitted with this rail's friction: the later rails hold it
+            model = dataclasses.replace(model, material=dataclasses.replace(model.material, **done["material"]))
+            joint = done["info"]["joint_material"]["values"]
+            material_std = dict(material_std or {}) | {f: v["joint_std"] for f, v in joint.items()}
         psd[rail] = np.asarray(done["psd"])
         info[rail] = done["info"]
     return FaithfulFit(model, psd, info)
@@ -142,7 +158,8 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
 
 def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: bool, iterations: int,
               fit_speed_from_m_s: float, state: ResumeState, progress: bool,
-              coarse_refit: bool, material_std: dict[str, float] | None) -> tuple[FineResult, list[str]]:
+              coarse_refit: bool, material_std: dict[str, float] | None,
+              joint_material: bool) -> tuple[FineResult, list[str]]:
     """One rail's fine fit (gradient on a steady rail, the corrected grid on a stick–slip one) and its runs."""
     if steady:
         fit_data = d.gradient_fit_runs(fit_speed_from_m_s)
@@ -160,7 +177,8 @@ def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: boo
             candidates = np.stack([again.theta, theta_c])
         res = fine_gradient_fit(coarse_sim, fine, d, fit_data, candidates,
                                 theta_range, prior=None, prior_weight=0.0, iterations=iterations, compare=False,
-                                state=state, progress=progress, material_std=material_std)
+                                state=state, progress=progress, material_std=material_std,
+                                joint_material=joint_material)
         return res, [r.run_id for r in fit_data.runs]
     span = np.array([0.3 * abs(theta_c[0]), 2.0 * abs(theta_c[1]), 0.0]) / 3
     res = fine_stick_slip_fit(RailSimulator(coarse, d, spec, theta_range), fine, d, theta_c, np.zeros(3), theta_range,
@@ -185,4 +203,5 @@ def _rail_info(rail: str, names, theta_c: np.ndarray, res: FineResult, kind: str
             "std": value(res.std), "pm_2sigma": value(2 * res.std), "reduced": value(theta_c),
             "reduced_minus_faithful": value(theta_c - res.theta), "model": res.info["reporting_model"],
             "dt_s": res.info["reporting_dt_s"], "step": res.info["step"],
-            "iterations": res.info.get("fine_iterations")}
+            "iterations": res.info.get("fine_iterations")} | (
+                {"joint_material": res.info["joint_material"]} if "joint_material" in res.info else {})
