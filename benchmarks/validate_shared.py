@@ -136,9 +136,12 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                         two = sigma2.get(rail, {}).get(k)
                         rows.append(_row(ds, "close-loop", f"{rail}.{k}", truth["friction"][rail][k], f[k],
                                          None if not two else two / 2, sec))
-                params = fitted.get("effect_params", {})
+                nuisance = fitted.get("nuisance") or {}  # a fixed line's drive ripple, where the close loop kept one
+                params = fitted.get("effect_params", {}) | {k: nuisance[k] for k in (
+                    "fixed_ripple_amplitude", "fixed_ripple_hz") if k in nuisance}
                 pitch_m = tomllib.loads((ds_dir / "dataset.toml").read_text())["chain"]["pitch_m"]
-                effect_2sigma = {k: v for e in rep.get("effects", []) for k, v in e.get("pm_2sigma", {}).items()}
+                effect_2sigma = {k: v for e in [*rep.get("effects", []), nuisance]
+                                 for k, v in e.get("pm_2sigma", {}).items()}
                 for eff in hidden.get("effect", []):
                     for field, value in hidden_field_values(eff, pitch_m):
                         two = effect_2sigma.get(field)

@@ -65,8 +65,9 @@ from .close_loop_candidates import (
     candidate_json,
     candidates_from_residual,
 )
-from .close_loop_faithful import FaithfulFit, faithful_refit, fitted_effect_names
+from .close_loop_faithful import FaithfulFit, effect_rail, faithful_refit, fitted_effect_names
 from .close_loop_judge import judge_candidate
+from .close_loop_nuisance import fixed_group_json, offer_nuisance, strongest_fixed_group, with_ripple, without_ripple
 from .close_loop_records import (
     band_table,
     effect_fields,
@@ -74,6 +75,7 @@ from .close_loop_records import (
     record_decisions,
     record_errors,
     record_faithful_effects,
+    record_nuisance,
 )
 from .close_loop_residuals import (
     estimation_floor_db,
@@ -121,6 +123,10 @@ class CloseLoopConfig:
     model (:mod:`fitting.close_loop_faithful`): the reported ``fitted`` are its values."""
     faithful_iterations: int = 6
     """Broyden iterations of the faithful fit after its one central-difference Jacobian."""
+    fixed_line_nuisance: bool = True
+    """In the faithful fit, offer the strongest line fixed in Hz a drive speed ripple at its frequency as a
+    nuisance, kept where it explains the bins away from the lines (:mod:`fitting.close_loop_nuisance`);
+    False: mask its bins only."""
     joint_material: bool = True
     """In the faithful fit, where the material was fitted to hysteresis tests: fit the p1–p5 the lead
     rail's friction is coupled to with it, the material fit as their prior
@@ -340,6 +346,7 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
                 harmonics |= _harmonic_excess(data[rail], evals[rail][0], dataset.rig.pitch_m, cfg.band)
             # the latest model's fixed lines: this round's candidates and the faithful refit are fitted without them
             fixed_lines = state["fixed_lines"] = fixed_line_bins(groups)
+            state["fixed_groups"] = [fixed_group_json(g) for g in groups if g.kind == "fixed"]
             runs = {r.run_id: r for r in dataset.runs}
             resolution = float(data[steady[0]].frequency_Hz[1]) if steady else 1.0
             found = candidates_from_residual(groups, runs, slow, harmonics, cfg.line_strength_db, resolution)
@@ -387,15 +394,29 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
     if cfg.faithful_fit and faithful.model is not None:
         t0 = time.perf_counter()
         saved = state.get("faithful")
+        # fitted without the lines fixed in Hz, as the candidates were: no catalog effect explains them, and
+        # left in they pull the friction (on rig-twofold the 43 Hz line and its sidebands)
+        fixed = [tuple(x) for x in state.get("fixed_lines") or []]
+        group = strongest_fixed_group(state.get("fixed_groups") or [])
+        lead = effect_rail(data, steady, cfg.fit_speed_from_m_s)
+        if saved is None and "nuisance" not in state and cfg.fixed_line_nuisance and group and lead:
+            log(f"phase 5: the {group['frequency_hz']:.1f} Hz line fixed in Hz — a drive speed ripple at it "
+                f"as a nuisance, on K={faithful.model.segment_links}?")
+            state["nuisance"] = offer_nuisance(faithful.model, data[lead].gradient_fit_runs(cfg.fit_speed_from_m_s),
+                                               current, group, fixed, cfg.selection.min_bic_gain) | {
+                "line": {k: v for k, v in group.items() if k not in ("score", "lines", "bins")}}
+        nuisance = state.get("nuisance")
         if saved is None:
-            # fitted without the lines fixed in Hz, as the candidates were: no catalog effect explains them, and
-            # left in they pull the friction (on rig-twofold the 43 Hz line and its sidebands)
-            fixed = [tuple(x) for x in state.get("fixed_lines") or []]
+            start, names = current, fitted_effect_names(decisions)
+            if nuisance and nuisance["kept"] and group:  # its line explained: its bins back in the fit
+                start = with_ripple(current, nuisance["frequency_hz"], nuisance["amplitude"])
+                names += ("fixed_ripple_amplitude",)
+                fixed = [x for x in fixed if list(x) not in group["bins"]]
             masked = {r: without_lines(data[r], fixed) for r in rails}
-            saved = faithful_refit(model, faithful.model, masked, steady, current, fitted_effect_names(decisions),
+            saved = faithful_refit(model, faithful.model, masked, steady, start, names,
                                    iterations=cfg.faithful_iterations, fit_speed_from_m_s=cfg.fit_speed_from_m_s,
                                    state_dir=state_dir, fingerprint=options, restart=restart, progress=progress,
-                                   coarse_refit=bool(fitted_effect_names(decisions) or fixed),
+                                   coarse_refit=bool(names or fixed),
                                    material_std=material_std, joint_material=cfg.joint_material,
                                    log=log).to_json()
             for r, info in saved["info"].items():
@@ -434,6 +455,8 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         report.negative_lines += [g.to_json() | ({"faithful_above_data_db": faithful.margins[id(g)]}
                                                  if id(g) in faithful.margins else {}) for g in sorted(kept, key=rank)]
     report.coarse_model_lines = list(coarse.values())
+    if cfg.faithful_fit and faithful.model is not None and state.get("nuisance"):
+        record_nuisance(report, state["nuisance"], report.faithful_fit)
     report.band_misfit = band_table(data, base_eval, final, steady)
     report.per_run = _per_run_table(dataset, data, base_eval, final, steady, truth, *truth_model)
     for row in report.per_run:  # the reduced model at its own fit, beside the reported one
@@ -441,9 +464,10 @@ def close_loop(dataset: Dataset, model: ChainModel, pset: ParameterSet, config: 
         row["reduced_after_db"] = float(reduced[row["rail"]][1][i])
     timings["faithful_check_s"] = timings.get("faithful_check_s", 0.0) + faithful.seconds
     report.fitted["friction"] = {r: dict(zip(FRICTION_NAMES, current.friction[r])) for r in rails}
-    report.fitted["effects"] = sorted(current.effects)
-    report.fitted["effect_params"] = {k: float(getattr(current.effect_params, k))
-                                         for k in effect_fields(current.effects)}
+    catalog = without_ripple(current)  # a nuisance is reported beside the effects (fitted.nuisance)
+    report.fitted["effects"] = sorted(catalog.effects)
+    report.fitted["effect_params"] = {k: float(getattr(catalog.effect_params, k))
+                                         for k in effect_fields(catalog.effects)}
     if report.faithful_fit:
         report.fitted["friction_pm_2sigma"] = {r: {k: i["pm_2sigma"][k] for k in FRICTION_NAMES}
                                                for r, i in report.faithful_fit.items() if i["moved"]}

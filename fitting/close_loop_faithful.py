@@ -66,7 +66,7 @@ class FaithfulFit:
         """What the close loop's state keeps (with :meth:`from_json`, the same result)."""
         return {"friction": {r: list(v) for r, v in self.model.friction.items()},
                 "effect_params": field_floats(self.model.effect_params),
-                "material": field_floats(self.model.material),
+                "material": field_floats(self.model.material), "effects": sorted(self.model.effects),
                 "psd": {r: np.asarray(p).tolist() for r, p in self.psd.items()}, "info": self.info}
 
     @classmethod
@@ -74,7 +74,8 @@ class FaithfulFit:
         """The fit saved by :meth:`to_json`, on the run model ``current`` it started from."""
         model = dataclasses.replace(current, friction={r: (v[0], v[1], v[2]) for r, v in doc["friction"].items()},
                                     effect_params=EffectParams(**doc["effect_params"]),
-                                    material=ZenerParams(**doc.get("material", field_floats(current.material))))
+                                    material=ZenerParams(**doc.get("material", field_floats(current.material))),
+                                    effects=frozenset(doc.get("effects", current.effects)))
         return cls(model, {r: np.asarray(p) for r, p in doc["psd"].items()}, doc["info"])
 
 

@@ -43,6 +43,26 @@ def record_faithful_effects(report: CloseLoopReport, info: dict) -> None:
                     e["pm_2sigma"] = {k: v for k, v in e["pm_2sigma"].items() if k not in fields}
                 e["fitted_at"] = f"faithful model {rail['model']}, jointly with rail {rail['rail']}'s friction"
 
+def record_nuisance(report: CloseLoopReport, nuisance: dict, info: dict) -> None:
+    """The nuisance ripple offered for the strongest line fixed in Hz (:mod:`fitting.close_loop_nuisance`):
+    ``fitted.nuisance``, and where it was kept, its line among the unexplained with what reproduced it."""
+    entry = {k: v for k, v in nuisance.items() if k != "line"}
+    report.fitted["nuisance"] = entry
+    if not nuisance["kept"]:
+        return
+    f0 = nuisance["frequency_hz"]
+    rail = next(i for i in info.values() if "fixed_ripple_amplitude" in i["faithful"])
+    a, two = rail["faithful"]["fixed_ripple_amplitude"], rail["pm_2sigma"]["fixed_ripple_amplitude"]
+    entry |= {"fixed_ripple_amplitude": a, "fixed_ripple_hz": f0, "pm_2sigma": {"fixed_ripple_amplitude": two},
+              "fitted_at": f"faithful model {rail['model']}, jointly with rail {rail['rail']}'s friction"}
+    line = next((u for u in report.unexplained if not u["order_locked"] and abs(u["frequency_hz"] - f0) < 0.5), None)
+    if line is None:  # the nuisance took it out of the residual: reported as it was found
+        line = dict(nuisance["line"])
+        report.unexplained.insert(0, line)
+    line["reproduced_by"] = (f"a drive speed ripple at {f0:.2f} Hz, amplitude {a:.3g} ± {two:.2g} (2σ): a nuisance "
+                             f"outside the catalog, fitted so that its source does not move the other parameters")
+
+
 def record_decisions(report: CloseLoopReport, decisions: list[dict]) -> None:
     """Add each effect's last decision to the report's ``effects`` (added) or ``rejected``."""
     last = {d["name"]: d for d in decisions}

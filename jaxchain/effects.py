@@ -369,6 +369,7 @@ for _effect in (
            fitted=("stribeck_dmu", "stribeck_v_s_m_s"), starts=((0.1, 0.05),), slow_runs=True, span=(0.2, 0.09)),
     Effect("fixed_ripple", "drive", (Parameter("fixed_ripple_amplitude", "1", 1.0e-2),
                                      Parameter("fixed_ripple_hz", "Hz", 1.0)),
-           chain_term=fixed_ripple_motion, in_catalog=False),
+           chain_term=fixed_ripple_motion, in_catalog=False,  # the close loop's nuisance for a fixed line
+           fitted=("fixed_ripple_amplitude",), held=("fixed_ripple_hz",)),
 ):
     register(_effect)
