@@ -160,10 +160,20 @@ def test_fixed_frequency_line_is_reported_unexplained(tmp_path_factory, tmp_path
     for e in [e for e in doc["rejected"] if e.get("held_out_runs", {}).get("runs")]:
         absent = [x for x in e["predicted_lines"] if not x["present"]]
         assert absent or not e["held_out_runs"]["bic_gain"] > CFG.selection.min_bic_gain, e["evidence"]
-    # the faithful refit of the friction leaves the fixed line out, as the candidates' fits did
-    masked = doc["faithful_fit"]["A"]["masked_fixed_lines"]
-    assert any(abs(f - 37.0) < 0.25 for _, f in masked)
-    assert {run for run, f in masked if abs(f - 37.0) < 0.25} == set(line["runs"])
+    # the faithful refit takes the line's source as a nuisance drive ripple (it explains the masked bins), at
+    # the amplitude the data were made with, and fits it with the friction, the line's bins back in
+    nuisance = doc["fitted"]["nuisance"]
+    assert nuisance["kept"] and nuisance["frequency_hz"] == pytest.approx(37.0, abs=0.25)
+    assert nuisance["masked_cost_with"] < nuisance["masked_cost_without"] - CFG.selection.min_bic_gain
+    assert nuisance["fixed_ripple_amplitude"] == pytest.approx(FIXED.fixed_ripple_amplitude, rel=0.05)
+    assert "drive speed ripple at 37.0" in line["reproduced_by"]
+    assert "fixed_ripple_amplitude" not in doc["fitted"]["effect_params"]  # a nuisance, not an effect found
+    assert not any(abs(f - 37.0) < 0.25 for _, f in doc["faithful_fit"]["A"]["masked_fixed_lines"])
+    # with the source left out (masked bins only) the faithful friction went +29 %, −71 %, +75 % from the truth
+    # (final error 10.8 dB); with the nuisance +3.6 %, −11 %, +3.0 % (1.55 dB): held to the stick–slip targets
+    truth = friction_csv_start(_MADE["fixed"], "A")
+    for name, tol, want in zip(("mu0", "G_s_per_m", "H_m_per_N"), (0.10, 0.30, 0.30), truth):
+        assert doc["fitted"]["friction"]["A"][name] == pytest.approx(want, rel=tol), name
 
 
 TWO_OPEN = pytest.mark.xfail(reason=(

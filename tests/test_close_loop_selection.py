@@ -7,6 +7,8 @@ perfectly (the two terms are the same there) — and predicts lines at 15.7, 31.
 others, which the data lack.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -231,3 +233,29 @@ def test_sidebands_and_harmonics_belong_to_their_line():
         theirs = [x for rid, x in out if rid == r.run_id]
         near = np.array([any(abs(x - fi) <= 2.5 * res for x in theirs) for fi in f])
         assert np.array_equal(w[i] == 0, near)  # ±2 bins around each of the run's own lines, nothing else
+
+
+def test_a_fixed_line_gets_a_nuisance_ripple_only_where_its_source_drives_the_chain(fixed_line):
+    """The drive ripple at 23 Hz explains the data away from its line (its sidebands and what it excites),
+    so the nuisance is kept, at the amplitude the data were made with; the same line added to the
+    spectra alone, as a sensor's hum would be, predicts nothing there, and the nuisance is refused."""
+    from fitting.close_loop_nuisance import offer_nuisance
+
+    ds, pset = fixed_line, load_params()
+    fine = build_model(ds.rig, K_DATA)
+    current = RunModel(pset.material, pset.drive, {"A": tuple(friction_csv_start(ds, "A"))}, frozenset(),
+                       EffectParams())
+    data = prepare_rail(ds, "A", RUN_IN_S, CFG.band)
+    lines = [(r.run_id, 23.0) for r in data.runs]
+    group = {"frequency_hz": 23.0, "lines": lines, "order_locked": False}
+    offer = offer_nuisance(fine, data, current, group, lines, RUN_RULE.min_bic_gain)
+    assert offer["kept"], offer
+    assert offer["masked_cost_with"] < offer["masked_cost_without"] - RUN_RULE.min_bic_gain
+    assert offer["amplitude"] == pytest.approx(0.012, rel=0.15)  # the line's power alone sets it
+    # the hum: the model's own spectrum (no ripple) with the data's line bins pasted in
+    base = _psd_and_errors(fine, data, current.spec("A"))[0]
+    near = np.abs(data.frequency_Hz - 23.0) <= 2.5 * (data.frequency_Hz[1] - data.frequency_Hz[0])
+    hum = dataclasses.replace(data, psd=np.where(near[None], data.psd, base))
+    refused = offer_nuisance(fine, hum, current, group, lines, RUN_RULE.min_bic_gain)
+    assert not refused["kept"], refused
+    assert refused["amplitude"] == pytest.approx(offer["amplitude"], rel=0.05)  # the same line, matched alike
