@@ -29,7 +29,11 @@ so an interrupted run resumes where it stopped):
    deferred before is proposed again when its lines are still there, since it was judged against a
    model without the effect added since (one effect's lines can hide another's on the held-out
    runs); each round adds one effect or ends the search, so this terminates.
-5. **Report.** The error before and after (stick–slip rails by their band
+5. **Faithful fit.** Each rail refitted on the faithful model from the reduced model's values, the
+   lead rail with the accepted effects' parameters and the coupled p1–p5, and a line fixed in Hz
+   whose source drives the chain taken in as a nuisance ripple (:mod:`fitting.close_loop_faithful`,
+   :mod:`fitting.close_loop_nuisance`): the reported ``fitted`` are its values.
+6. **Report.** The error before and after (stick–slip rails by their band
    levels), the effects with their parameters (±2σ), evidence and criterion
    gain, and every residual the final model leaves
    (:class:`fitting.close_loop_result.CloseLoopReport`).
