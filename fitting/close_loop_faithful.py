@@ -141,16 +141,17 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
             res, runs = _fit_rail(coarse, fine, d, spec, theta_c, theta_range, rail in steady, iterations,
                                   fit_speed_from_m_s, state, progress, coarse_refit, material_std,
                                   joint_material and rail == lead)
-            done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(), "material": res.material,
+            done = {"theta": res.theta.tolist(), "psd": np.asarray(res.psd).tolist(),
                     "info": _rail_info(rail, names, theta_c, res, kind, runs)}
             state["result"] = done
             if not done["info"]["moved"]:
                 log(f"phase 5: rail {rail}: the faithful fit took no step from the K={coarse.segment_links} values "
                     f"(its Jacobian or grid found no descent); they are reported, and its std is not a real one")
         model = _with(model, rail, names, np.asarray(done["theta"]))
-        if done.get("material"):  # fitted with this rail's friction: the later rails hold it
-            model = dataclasses.replace(model, material=dataclasses.replace(model.material, **done["material"]))
-            joint = done["info"]["joint_material"]["values"]
+        joint = done["info"].get("joint_material", {}).get("values")
+        if joint:  # the material fitted with this rail's friction: the later rails hold it
+            model = dataclasses.replace(model, material=dataclasses.replace(
+                model.material, **{f: v["joint"] for f, v in joint.items()}))
             material_std = dict(material_std or {}) | {f: v["joint_std"] for f, v in joint.items()}
         psd[rail] = np.asarray(done["psd"])
         info[rail] = done["info"]

@@ -25,7 +25,7 @@ import numpy as np
 from jaxchain.params import EffectParams
 
 from .close_loop_candidates import RunModel
-from .close_loop_residuals import FIXED_LINE_HALF_WIDTH_BINS, fixed_line_bins, without_lines
+from .close_loop_residuals import fixed_line_bins, line_mask, without_lines
 from .friction import RailRuns, RailSimulator
 from .run_residuals import LineGroup
 from .spectra import spectral_residuals
@@ -46,21 +46,7 @@ def fixed_group_json(g: LineGroup) -> dict:
 
 def strongest_fixed_group(groups: list[dict]) -> dict | None:
     """The fixed-frequency group (:func:`fixed_group_json`) of the highest score, or None."""
-    fixed = [g for g in groups if not g["order_locked"]]
-    return max(fixed, key=lambda g: g["score"]) if fixed else None
-
-
-def line_power(psd: np.ndarray, data: RailRuns, lines: list[tuple[str, float]]) -> np.ndarray:
-    """Power (B,) of ``psd`` (B, F) in ±:data:`FIXED_LINE_HALF_WIDTH_BINS` bins of each run's line (0 where
-    a run has none)."""
-    df = float(data.frequency_Hz[1] - data.frequency_Hz[0])
-    out = np.zeros(len(data.runs))
-    row = {r.run_id: i for i, r in enumerate(data.runs)}
-    for run_id, f in lines:
-        if run_id in row:
-            near = np.abs(data.frequency_Hz - f) <= (FIXED_LINE_HALF_WIDTH_BINS + 0.5) * df
-            out[row[run_id]] = float(np.sum(psd[row[run_id], near]))
-    return out
+    return max(groups, key=lambda g: g["score"]) if groups else None
 
 
 def with_ripple(m: RunModel, frequency_hz: float, amplitude: float) -> RunModel:
@@ -70,7 +56,7 @@ def with_ripple(m: RunModel, frequency_hz: float, amplitude: float) -> RunModel:
 
 
 def without_ripple(m: RunModel) -> RunModel:
-    """The run model with the nuisance switched off (its line then shows in the residual again)."""
+    """The run model with the nuisance switched off: its catalog effects."""
     fx = dataclasses.replace(m.effect_params, fixed_ripple_amplitude=EffectParams().fixed_ripple_amplitude)
     return dataclasses.replace(m, effects=m.effects - {NUISANCE}, effect_params=fx)
 
@@ -88,16 +74,20 @@ def offer_nuisance(fine_model, data: RailRuns, current: RunModel, group: dict, f
 
     Returns:
         JSON-able: frequency_hz, amplitude (the start of its fit), the masked cost without and with it,
-        the line power ratio data/model per run and ``kept``.
+        the runs whose line it was matched to and ``kept``.
     """
     f0 = float(group["frequency_hz"])
     spec = with_ripple(current, f0, 0.0).spec(data.rail, ("fixed_ripple_amplitude",))
     span = np.array([[0.0], [50 * TRIAL_AMPLITUDE]])
     sim = RailSimulator(fine_model, data, spec, span, float64=True)
     base, trial = sim.spectra(np.array([[0.0], [TRIAL_AMPLITUDE]]))
-    lines = [tuple(x) for x in group["lines"]]
-    excess = line_power(data.psd, data, lines) - line_power(base, data, lines)
-    response = line_power(trial, data, lines) - line_power(base, data, lines)
+    near = line_mask(data, [tuple(x) for x in group["lines"]])  # the line's bins in each run
+
+    def line_power(psd):  # (B,)
+        return np.sum(np.where(near, psd, 0.0), axis=1)
+
+    excess = line_power(data.psd) - line_power(base)
+    response = line_power(trial) - line_power(base)
     seen = (excess > 0) & (response > 0)
     # the line's power grows as the amplitude squared: the median over the runs that show it
     amplitude = TRIAL_AMPLITUDE * float(np.sqrt(np.median(excess[seen] / response[seen]))) if seen.any() else 0.0

@@ -108,13 +108,20 @@ def fixed_line_bins(groups: list[LineGroup]) -> list[tuple[str, float]]:
     return out
 
 
-def without_lines(data: RailRuns, lines: list[tuple[str, float]],
-                  half_width_bins: int = FIXED_LINE_HALF_WIDTH_BINS) -> RailRuns:
-    """``data`` with zero weight in ±``half_width_bins`` around each (run id, frequency Hz) of its runs."""
-    weights = np.array(data.weights, float)
+def line_mask(data: RailRuns, lines: list[tuple[str, float]],
+              half_width_bins: int = FIXED_LINE_HALF_WIDTH_BINS) -> np.ndarray:
+    """(B, F) true in ±``half_width_bins`` around each (run id, frequency Hz) of ``data``'s runs."""
+    mask = np.zeros(data.weights.shape, bool)
     df = float(data.frequency_Hz[1] - data.frequency_Hz[0])
     row = {r.run_id: i for i, r in enumerate(data.runs)}
     for run_id, f in lines:
         if run_id in row:
-            weights[row[run_id], np.abs(data.frequency_Hz - f) <= (half_width_bins + 0.5) * df] = 0.0
+            mask[row[run_id]] |= np.abs(data.frequency_Hz - f) <= (half_width_bins + 0.5) * df
+    return mask
+
+
+def without_lines(data: RailRuns, lines: list[tuple[str, float]],
+                  half_width_bins: int = FIXED_LINE_HALF_WIDTH_BINS) -> RailRuns:
+    """``data`` with zero weight in ±``half_width_bins`` around each (run id, frequency Hz) of its runs."""
+    weights = np.where(line_mask(data, lines, half_width_bins), 0.0, np.asarray(data.weights, float))
     return dataclasses.replace(data, weights=weights)
