@@ -204,6 +204,6 @@ def _rail_info(rail: str, names, theta_c: np.ndarray, res: FineResult, kind: str
             "fitted_runs": runs, "unknowns": list(names), "faithful": value(res.theta),
             "std": value(res.std), "pm_2sigma": value(2 * res.std), "reduced": value(theta_c),
             "reduced_minus_faithful": value(theta_c - res.theta), "model": res.info["reporting_model"],
-            "dt_s": res.info["reporting_dt_s"], "step": res.info["step"],
+            "dt_s": res.info["reporting_dt_s"], "step": res.info["step"], "stage_s": res.info.get("stage_s", {}),
             "iterations": res.info.get("fine_iterations")} | (
                 {"joint_material": res.info["joint_material"]} if "joint_material" in res.info else {})

@@ -20,6 +20,7 @@ statistics by the fine model's offset at the coarse optimum and searches again
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +33,7 @@ from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segme
 
 from ._lm import SPECTRAL, central_differences, damped_step, gauss_newton_covariance
 from .spectra import level_db
+from .stages import StageClock
 
 FIDELITY_BANDS = ((0.5, 20.0), (20.0, 50.0), (50.0, 100.0))
 """Bands (Hz) of the fidelity comparison, as in issue 13's table."""
@@ -80,6 +82,8 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
     rule = SPECTRAL
     saved = None if state is None else state.get(key)
     if saved is None:
+        if progress:
+            tqdm.write(f"{label}: the residuals and a central-difference Jacobian at the start …", file=sys.stderr)
         z = np.asarray(z0, float)[None]
         r = residuals(z)
         saved = {"z": z[0].tolist(), "lam": rule.initial, "cost": float(np.sum(r**2)), "r": r[0].tolist(),
@@ -127,6 +131,8 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         bar.update(1)
     bar.close()
     if refresh_every > 0 and updates:
+        if progress:
+            tqdm.write(f"{label}: a fresh Jacobian at the end …", file=sys.stderr)
         fresh()
         keep()
     return FineDescent(z, cost, r, J, it, jacobians)
@@ -388,36 +394,44 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     scale, names = spec.scale, spec.names
     candidates = np.atleast_2d(np.asarray(candidates, float))
     theta_c = candidates[0]
-    conv = converged_step(fine_model, fit_data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2,
-                          float64=True)
+    clock = StageClock(f"fit rail {data.rail} · fine K={fine_model.segment_links}", progress)
+    with clock.stage("step convergence"):
+        conv = converged_step(fine_model, fit_data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2,
+                              float64=True)
     fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"], float64=True)
-    label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)} float64"
+    clock.label = label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)} float64"
     res, jac = scaled_residuals(fine, prior, prior_weight)
-    chosen = fine_start(res, candidates / scale, state)
+    with clock.stage(f"the fine cost of {len(candidates)} start(s)"):
+        chosen = fine_start(res, candidates / scale, state)
     z0 = np.asarray(chosen["candidates"][chosen["best"]])
     s_eff, corr = welch_noise(fine.samples - fine.start, int(round(SEGMENT_S * fine_model.rig.sample_rate_hz)))
     bins = int(np.count_nonzero(fit_data.weights))
-    fd = broyden_descent(res, jac, z0, iterations=iterations, state=state, key="fine", progress=progress,
-                         label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL,
-                         std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION)
+    with clock.stage("descent (a first Jacobian, then one simulation per iteration)"):
+        fd = broyden_descent(res, jac, z0, iterations=iterations, state=state, key="fine", progress=progress,
+                             label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL,
+                             std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION)
     theta = fd.z * scale
-    coupling = None if not material_std else material_conditioning(
-        fine_model, fit_data, spec, theta_range, fine.dt_s, theta, material_std, fd.jacobian, fd.residuals, state)
+    with clock.stage("the material's conditioning"):
+        coupling = None if not material_std else material_conditioning(
+            fine_model, fit_data, spec, theta_range, fine.dt_s, theta, material_std, fd.jacobian, fd.residuals,
+            state)
     own_std, _, own = fit_std(fd.jacobian, fd.residuals, bins, corr)
     freed = coupling.coupled(own_std) if coupling is not None and joint_material else ()
     rep_spec, rep_fd = spec, fd  # the unknowns reported: the friction, and the material fitted with it
     if coupling is not None and freed:
-        rep_spec, rep_fd = joint_material_descent(
-            fine, coupling, freed, fd, own["s2"], prior=prior, prior_weight=prior_weight, theta_range=theta_range,
-            state=state, progress=progress, label=f"{label} · with {', '.join(freed)}",
-            std=lambda J, r: fit_std(J, r, bins, corr)[0])
+        with clock.stage(f"joint descent with {', '.join(freed)}"):
+            rep_spec, rep_fd = joint_material_descent(
+                fine, coupling, freed, fd, own["s2"], prior=prior, prior_weight=prior_weight,
+                theta_range=theta_range, state=state, progress=progress, label=f"{label} · with {', '.join(freed)}",
+                std=lambda J, r: fit_std(J, r, bins, corr)[0])
     k, rep_scale = len(names), rep_spec.scale
     theta_all = rep_fd.z * rep_scale
     theta = theta_all[:k]
     span = theta_range if not freed else np.vstack(
         [np.hstack([theta_range, np.tile(theta_all[k:], (len(theta_range), 1))]), theta_all[None]])
     finer = RailSimulator(fine_model, fit_data, rep_spec, span, dt_s=fine.dt_s / 2, float64=True)
-    psd_finer = finer.spectra(theta_all)[0]
+    with clock.stage(f"the half step's check (dt={finer.dt_s:.3g}s)"):
+        psd_finer = finer.spectra(theta_all)[0]
     d = fit_data
     r_finer = np.asarray(spectral_residuals(psd_finer, d.db, d.noise, d.weights), float).reshape(-1)
     r_finer = np.concatenate([r_finer, rep_fd.residuals[r_finer.size:]])  # the prior's entries do not change
@@ -432,7 +446,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
     all_fine = RailSimulator(fine_model, data, rep_spec, span, dt_s=fine.dt_s, float64=True) if (
         freed or len(data.runs) != len(fit_data.runs)) else fine
-    psd = all_fine.spectra(theta_all)[0]
+    with clock.stage(f"the spectra of the rail's {len(data.runs)} runs"):
+        psd = all_fine.spectra(theta_all)[0]
     table = None
     noise_db = 10 / np.log(10) / np.sqrt(s_eff)
     if compare:
@@ -443,7 +458,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                 rows[reporting] = psd
             else:
                 sim = RailSimulator(m, data, rep_spec, span)
-                rows[_label(m, sim.dt_s)] = sim.spectra(theta_all[None])[0]
+                with clock.stage(f"the comparison's {_label(m, sim.dt_s)}"):
+                    rows[_label(m, sim.dt_s)] = sim.spectra(theta_all[None])[0]
         keep = np.array([r in fit_data.runs for r in data.runs])
         halved = fidelity_table(data.rail, [r.run_id for r in fit_data.runs], d.frequency_Hz, d.noise, d.psd,
                                 reporting, {reporting: psd[keep], _label(fine_model, finer.dt_s): psd_finer},
@@ -453,7 +469,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                            halved[halved.model != reporting]], ignore_index=True)
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
-            "fine_iterations": fd.iterations, "fine_jacobians": fd.jacobians, "fine_cost": fd.cost,
+            "stage_s": clock.seconds, "fine_iterations": fd.iterations, "fine_jacobians": fd.jacobians,
+            "fine_cost": fd.cost,
             "fine_start": {"candidates": [dict(zip(names, map(float, c * scale)))
                                           for c in np.asarray(chosen["candidates"])],
                            "fine_costs": chosen["costs"], "chosen": chosen["best"]},
@@ -494,21 +511,27 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     from .friction import RailSimulator, grid_search
 
     spec = coarse_sim.spec
-    conv = converged_step(fine_model, data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2)
+    clock = StageClock(f"grid rail {data.rail} · fine K={fine_model.segment_links}", progress)
+    with clock.stage("step convergence"):
+        conv = converged_step(fine_model, data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2)
     fine = RailSimulator(fine_model, data, spec, theta_range, dt_s=conv["dt_s"])
+    clock.label = label = f"grid rail {data.rail} · coarse corrected to fine {_label(fine_model, fine.dt_s)}"
     saved = None if state is None else state.get("fine_offset")
     if saved is None:
-        both = [s.spectra(theta_c[None])[0] for s in (fine, coarse_sim)]
+        with clock.stage("the fine model's offset at the coarse optimum"):
+            both = [s.spectra(theta_c[None])[0] for s in (fine, coarse_sim)]
         saved = (fine.statistics_db(both[0]) - coarse_sim.statistics_db(both[1])).tolist()
         if state is not None:
             state["fine_offset"] = saved
     offset = np.asarray(saved)
     target = coarse_sim.statistics_db(data.psd) - offset
-    label = f"grid rail {data.rail} · coarse corrected to fine {_label(fine_model, fine.dt_s)}"
-    theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds, progress=progress,
-                                     state=state, key="fine_grid", target=target, label=label)
-    psd = fine.spectra(theta[None])[0]
-    stat_std = statistics_std(coarse_sim, theta, target, span)
+    with clock.stage("the corrected grid"):
+        theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds,
+                                         progress=progress, state=state, key="fine_grid", target=target, label=label)
+    with clock.stage(f"the fine spectra of the rail's {len(data.runs)} runs"):
+        psd = fine.spectra(theta[None])[0]
+    with clock.stage("the statistics' sensitivities"):
+        stat_std = statistics_std(coarse_sim, theta, target, span)
     std = np.sqrt(grid_std**2 + stat_std**2 + (theta - theta_c) ** 2)
     table = None
     if compare:
@@ -517,13 +540,14 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
         for m in comparison_models(coarse_sim.model, fine_model):
             if m is not fine_model:
                 sim = coarse_sim if m is coarse_sim.model else RailSimulator(m, data, spec, theta_range)
-                rows[_label(m, sim.dt_s)] = sim.spectra(theta[None])[0]
+                with clock.stage(f"the comparison's {_label(m, sim.dt_s)}"):
+                    rows[_label(m, sim.dt_s)] = sim.spectra(theta[None])[0]
         table = fidelity_table(data.rail, [r.run_id for r in data.runs], data.frequency_Hz, data.noise, data.psd,
                                reporting, rows, float("nan"))
     names = spec.names
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
-            "coarse": dict(zip(names, map(float, theta_c))),
+            "stage_s": clock.seconds, "coarse": dict(zip(names, map(float, theta_c))),
             "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
             "std_parts": {"grid_spread": dict(zip(names, map(float, grid_std))),
                           "statistics_misfit": dict(zip(names, map(float, stat_std))),

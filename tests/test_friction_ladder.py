@@ -8,6 +8,7 @@ K = 10 rung for the start grid and the first iterations, the full chain at its o
 """
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from fitting.friction import (
     start_grid,
 )
 from fitting.material_coupling import material_conditioning
+from fitting.stages import StageClock
 from fitting.virtual_rig import run_id, write_virtual_dataset
 from jaxchain import FrictionParams, build_model, load_dataset, load_params
 from jaxchain.params import ParameterSet
@@ -67,11 +69,17 @@ def finer_data(tmp_path_factory):
 
 def test_ladder_recovers_friction_of_a_finer_model_within_the_targets_and_its_2_sigma(finer_data, tmp_path):
     ds, pset, truth, data_dt = finer_data
+    t0 = time.perf_counter()
     fit = fit_friction(ds, pset.material, pset.drive, build_model(ds.rig, 10), rails=["A"], run_in_s=5.0, starts=3,
                        iterations=3, fine_model=build_model(ds.rig, 1), compare=False, state_dir=tmp_path,
                        progress=False)
+    wall = time.perf_counter() - t0
     r = fit.rails["A"]
     fid = r["fidelity"]
+    # the fine stage's clock: every stage timed once, within the call's own wall time
+    stages = fid["stage_s"]
+    assert {"step convergence", "the material's conditioning"} <= set(stages)
+    assert all(v > 0 for v in stages.values()) and sum(stages.values()) < wall
     assert fid["reporting_segment_links"] == 1 and fid["reporting_dt_s"] > 1.5 * data_dt  # the data is finer
     names = list(TOLERANCE)
     theta, true = np.array([r[n] for n in names]), np.array([getattr(truth, n) for n in names])
@@ -155,3 +163,19 @@ def test_joint_material_descent_corrects_a_material_off_by_its_std_and_the_frict
     held = [f for f in ZENER_FIELDS if f not in joint["fields"]]  # their shifts make std_parts["material"]
     for name, sd in parts["material"].items():
         np.testing.assert_allclose(sd, np.sqrt(sum(parts["material_shifts"][f][name] ** 2 for f in held)), rtol=1e-9)
+
+
+def test_stage_clock_announces_each_stage_and_adds_up_a_recurring_one(capsys):
+    clock = StageClock("fit rail A · fine K=1", progress=True)
+    for pause in (0.02, 0.03):
+        with clock.stage("descent"):
+            time.sleep(pause)
+    with pytest.raises(RuntimeError), clock.stage("check"):  # a stage that fails is timed too
+        raise RuntimeError
+    assert clock.seconds["descent"] >= 0.05 and set(clock.seconds) == {"descent", "check"}
+    err = capsys.readouterr().err
+    assert err.count("fit rail A · fine K=1 · descent …") == 2 and "· check …" in err
+    quiet = StageClock("x", progress=False)
+    with quiet.stage("descent"):
+        pass
+    assert capsys.readouterr().err == "" and "descent" in quiet.seconds
