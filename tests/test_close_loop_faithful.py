@@ -20,6 +20,7 @@ from jaxchain import load_params
 from jaxchain.params import EffectParams
 
 P1 = "p1_N_per_m"
+K3 = "maxwell2_k_N_per_m"  # a material effect's field: fitted jointly too, held in EffectParams
 
 
 def _rail(n_fast: int):
@@ -34,18 +35,21 @@ def test_the_lead_rails_joint_material_is_held_by_the_next_rail_and_saved(monkey
                        frozenset(), EffectParams())
     hysteresis_p1 = pset.material.p1_N_per_m
     joint_p1, joint_std = 1.01 * hysteresis_p1, 0.002 * hysteresis_p1
-    material_std = {P1: 0.004 * hysteresis_p1, "p3_Ns_per_m": 0.01 * pset.material.p3_Ns_per_m}
+    material_std = {P1: 0.004 * hysteresis_p1, "p3_Ns_per_m": 0.01 * pset.material.p3_Ns_per_m, K3: 5e3}
+    joint_k3 = 5.1e5
     calls = []
 
     def fake_fit(coarse, fine, d, spec, theta_c, theta_range, steady, iterations, fit_speed, state, progress,
                  coarse_refit, mstd, joint):
-        calls.append({"rail": d.rail, "material": spec.material, "material_std": dict(mstd), "joint": joint})
+        calls.append({"rail": d.rail, "material": spec.material, "material_std": dict(mstd), "joint": joint,
+                      "k3": spec.effect_params.maxwell2_k_N_per_m})
         info = {"reporting_model": "K=1", "reporting_dt_s": 5e-5, "step": {}, "fine_iterations": 1}
         material = {}
         if joint:  # the lead rail: p1 fitted with its friction
-            material = {P1: joint_p1}
-            info["joint_material"] = {"fields": [P1], "values": {P1: {
-                "hysteresis": hysteresis_p1, "joint": joint_p1, "std": material_std[P1], "joint_std": joint_std}}}
+            material = {P1: joint_p1, K3: joint_k3}
+            info["joint_material"] = {"fields": [P1, K3], "values": {
+                P1: {"hysteresis": hysteresis_p1, "joint": joint_p1, "std": material_std[P1], "joint_std": joint_std},
+                K3: {"hysteresis": 5e5, "joint": joint_k3, "std": material_std[K3], "joint_std": 1e3}}}
         res = FineResult(theta_c * 1.01, 0.01 * theta_c, np.zeros((1, 4)), info, None, material)
         return res, [r.run_id for r in d.runs]
 
@@ -61,9 +65,9 @@ def test_the_lead_rails_joint_material_is_held_by_the_next_rail_and_saved(monkey
     assert (lead["rail"], lead["joint"], other["rail"], other["joint"]) == ("B", True, "A", False)
     assert lead["material"].p1_N_per_m == hysteresis_p1
     # the rail after the lead holds its fit, conditioned on the joint std of what it fitted and the others as given
-    assert other["material"].p1_N_per_m == joint_p1
-    assert other["material_std"] == {P1: joint_std, "p3_Ns_per_m": material_std["p3_Ns_per_m"]}
-    assert fit.model.material.p1_N_per_m == joint_p1
+    assert other["material"].p1_N_per_m == joint_p1 and other["k3"] == joint_k3
+    assert other["material_std"] == {P1: joint_std, "p3_Ns_per_m": material_std["p3_Ns_per_m"], K3: 1e3}
+    assert fit.model.material.p1_N_per_m == joint_p1 and fit.model.effect_params.maxwell2_k_N_per_m == joint_k3
     assert fit.info["B"]["joint_material"]["values"][P1]["joint"] == joint_p1
     again = FaithfulFit.from_json(fit.to_json(), current)
     assert again.model == fit.model
