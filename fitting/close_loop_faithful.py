@@ -150,7 +150,7 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
         model = _with(model, rail, names, np.asarray(done["theta"]))
         joint = done["info"].get("joint_material", {}).get("values")
         if joint:  # the material fitted with this rail's friction: the later rails hold it
-            model = _with_material(model, {f: v["joint"] for f, v in joint.items()})
+            model = _with_fields(model, {f: v["joint"] for f, v in joint.items()})
             material_std = dict(material_std or {}) | {f: v["joint_std"] for f, v in joint.items()}
         psd[rail] = np.asarray(done["psd"])
         info[rail] = done["info"]
@@ -190,14 +190,13 @@ def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: boo
 def _with(m: RunModel, rail: str, names: tuple[str, ...], theta: np.ndarray) -> RunModel:
     """The run model with ``names`` of ``rail`` set to ``theta`` (friction first, then effect fields)."""
     mu0, G, H = (float(x) for x in theta[:3])
-    friction = dict(m.friction) | {rail: (mu0, G, H)}
-    fx = dataclasses.replace(m.effect_params, **{n: float(x) for n, x in zip(names[3:], theta[3:])})
-    return dataclasses.replace(m, friction=friction, effect_params=fx)
+    m = dataclasses.replace(m, friction=dict(m.friction) | {rail: (mu0, G, H)})
+    return _with_fields(m, {n: float(x) for n, x in zip(names[3:], theta[3:])})
 
 
-def _with_material(m: RunModel, values: dict[str, float]) -> RunModel:
-    """The run model with jointly fitted material ``values`` set: Zener_M's fields in its material, a
-    material effect's (maxwell2's k and d) in its effect parameters."""
+def _with_fields(m: RunModel, values: dict[str, float]) -> RunModel:
+    """The run model with ``values`` set: Zener_M's fields in its material, the others (effect
+    parameters, a material effect's such as maxwell2's k and d among them) in its effect parameters."""
     zener = {f.name for f in dataclasses.fields(m.material)}
     return dataclasses.replace(
         m, material=dataclasses.replace(m.material, **{f: v for f, v in values.items() if f in zener}),

@@ -82,8 +82,6 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
     rule = SPECTRAL
     saved = None if state is None else state.get(key)
     if saved is None:
-        if progress:
-            tqdm.write(f"{label}: the residuals and a central-difference Jacobian at the start …", file=sys.stderr)
         z = np.asarray(z0, float)[None]
         r = residuals(z)
         saved = {"z": z[0].tolist(), "lam": rule.initial, "cost": float(np.sum(r**2)), "r": r[0].tolist(),
