@@ -7,6 +7,10 @@ to data made with 0.006, and rail B's G comes out −27 %; on a virtual rig an i
 refitted on the faithful model (``faithful_segment_links``, the full chain by default) at the step
 :func:`fitting.fidelity.converged_step` picks, from the reduced model's values:
 
+* first, on the rail named next, the held fields that place the effects' lines (a drive ripple's order, a
+  nuisance's frequency, a pitch pattern's phase) are tuned until the faithful model puts each line where
+  the records have it (:mod:`fitting.line_tuning`): read off the residual spectra (or, the phase, held at
+  0) they are not precise enough, and the friction fitted with them takes up the difference;
 * the steady rail with most fitted runs: its μ0, G, H **jointly with the accepted run effects' fitted
   parameters** (the amplitudes they trade off against), one central-difference Jacobian then Broyden
   updates (:func:`fitting.fidelity.fine_gradient_fit`), and, with ``joint_material``, the p1–p5 its
@@ -39,6 +43,7 @@ from jaxchain.resume import Fingerprint, ResumeState
 from .close_loop_candidates import RunModel
 from .fidelity import FineResult, fine_gradient_fit, fine_stick_slip_fit
 from .friction import FRICTION_NAMES, RailRuns, RailSimulator, descend, start_grid
+from .line_tuning import TUNED_FIELDS, TUNED_PHASES, tune_lines
 
 COARSE_REFIT_STARTS = 3
 """Points per friction unknown (μ0, G) of the coarse re-descent's start grid (:func:`fitting.friction.start_grid`)."""
@@ -82,7 +87,8 @@ class FaithfulFit:
 def fitted_effect_names(decisions: list[dict]) -> tuple[str, ...]:
     """The fitted parameters (EffectParams fields) of the run effects the decisions accepted; those read
     off a line (ratio, cavities) stay held: a gradient does not move a line's frequency (on a virtual rig
-    a ratio 0.11 % off stayed there in 3 iterations, 15.731 → 15.733 against 15.748)."""
+    a ratio 0.11 % off stayed there in 3 iterations, 15.731 → 15.733 against 15.748); the ratio is tuned
+    to the records' line instead (:func:`fitting.line_tuning.tune_lines`)."""
     return tuple(f for d in decisions if d["accepted"] for f in REGISTRY[d["name"]].fitted)
 
 
@@ -119,6 +125,18 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
     lead = effect_rail(data, steady, fit_speed_from_m_s)
     order = ([lead] if lead else []) + [r for r in sorted(data) if r != lead]
     model, psd, info = current, {}, {}
+    tuned: list[dict] = []
+    if lead and model.effects & (TUNED_FIELDS.keys() | TUNED_PHASES.keys()):  # the friction trades off against them
+        state = ResumeState(None if state_dir is None else Path(state_dir) / ".close_loop_faithful_lines_state.json",
+                            Fingerprint.of("close-loop line tuning", options=fingerprint | {
+                                "rail": lead, "effects": sorted(model.effects), "friction": model.friction[lead],
+                                "effect_params": field_floats(model.effect_params),
+                                "material": field_floats(model.material), "fine_segments": fine.segments}),
+                            restart=restart)
+        if "lines" not in state:
+            state["lines"] = tune_lines(fine, data[lead].gradient_fit_runs(fit_speed_from_m_s), model, log=log)[1]
+        tuned = state["lines"]
+        model = _with_fields(model, {t["field"]: t["tuned"] for t in tuned})
     for rail in order:
         names = FRICTION_NAMES + (effect_names if rail == lead else ())
         theta_c = np.array(list(model.friction[rail]) + [getattr(model.effect_params, n) for n in names[3:]], float)
@@ -153,7 +171,7 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
             model = _with_fields(model, {f: v["joint"] for f, v in joint.items()})
             material_std = dict(material_std or {}) | {f: v["joint_std"] for f, v in joint.items()}
         psd[rail] = np.asarray(done["psd"])
-        info[rail] = done["info"]
+        info[rail] = done["info"] | ({"tuned_lines": tuned} if rail == lead and tuned else {})
     return FaithfulFit(model, psd, info)
 
 

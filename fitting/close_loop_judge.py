@@ -50,7 +50,8 @@ def split_runs(d: RailRuns, cand: Candidate, fit_speed_from_m_s: float) -> tuple
 
 
 LINE_HZ = {"drive_ripple": lambda held, base: held["ripple_ratio"] * base["sprocket"],
-           "pitch_pattern": lambda held, base: base["meshing"] / held["pitch_cavities"]}
+           "pitch_pattern": lambda held, base: base["meshing"] / held["pitch_cavities"],
+           "fixed_ripple": lambda held, base: held["fixed_ripple_hz"]}
 """The frequency of the line an effect read off a line predicts in a run ({family: Hz} of
 :func:`fitting.run_residuals.base_frequencies`), from its held parameters."""
 

@@ -34,6 +34,10 @@ def record_faithful_effects(report: CloseLoopReport, info: dict) -> None:
     reduced model's values beside them."""
     for e in report.effects:
         for rail in info.values():
+            for t in rail.get("tuned_lines", []):  # a held line field, tuned to the records (fitting.line_tuning)
+                if t["effect"] == e["name"]:
+                    e["read_off_params"] = e.get("read_off_params", {}) | {t["field"]: t["read_off"]}
+                    e["params"] = e["params"] | {t["field"]: t["tuned"]}
             fields = [f for f in e["params"] if f in rail["faithful"]]
             if fields:
                 e["reduced_model_params"] = {f: e["params"][f] for f in fields}
@@ -43,6 +47,11 @@ def record_faithful_effects(report: CloseLoopReport, info: dict) -> None:
                     e["pm_2sigma"] = {k: v for k, v in e["pm_2sigma"].items() if k not in fields}
                 e["fitted_at"] = f"faithful model {rail['model']}, jointly with rail {rail['rail']}'s friction"
 
+def tuned_value(rail: dict, field: str, read_off: float) -> float:
+    """A held line field's value after :func:`fitting.line_tuning.tune_lines` on ``rail``, else ``read_off``."""
+    return next((t["tuned"] for t in rail.get("tuned_lines", []) if t["field"] == field), read_off)
+
+
 def record_nuisance(report: CloseLoopReport, nuisance: dict, info: dict) -> None:
     """The nuisance ripple offered for the strongest line fixed in Hz (:mod:`fitting.close_loop_nuisance`):
     ``fitted.nuisance``, and where it was kept, its line among the unexplained with what reproduced it."""
@@ -50,10 +59,11 @@ def record_nuisance(report: CloseLoopReport, nuisance: dict, info: dict) -> None
     report.fitted["nuisance"] = entry
     if not nuisance["kept"]:
         return
-    f0 = nuisance["frequency_hz"]
     rail = next(i for i in info.values() if "fixed_ripple_amplitude" in i["faithful"])
+    f0 = tuned_value(rail, "fixed_ripple_hz", nuisance["frequency_hz"])
     a, two = rail["faithful"]["fixed_ripple_amplitude"], rail["pm_2sigma"]["fixed_ripple_amplitude"]
-    entry |= {"fixed_ripple_amplitude": a, "fixed_ripple_hz": f0, "pm_2sigma": {"fixed_ripple_amplitude": two},
+    entry |= {"fixed_ripple_amplitude": a, "fixed_ripple_hz": f0, "read_off_hz": nuisance["frequency_hz"],
+              "pm_2sigma": {"fixed_ripple_amplitude": two},
               "fitted_at": f"faithful model {rail['model']}, jointly with rail {rail['rail']}'s friction"}
     line = next((u for u in report.unexplained if not u["order_locked"] and abs(u["frequency_hz"] - f0) < 0.5), None)
     if line is None:  # the nuisance took it out of the residual: reported as it was found

@@ -210,6 +210,23 @@ def fit_std(jacobian: np.ndarray, residuals: np.ndarray, bins: int, correlation:
                         "conditioning_std": None if conditioning is None else np.sqrt(np.diag(conditioning))}
 
 
+def joint_std_floor(joint_std: np.ndarray, held_std: np.ndarray, prior_std: np.ndarray, runs: int) -> np.ndarray:
+    """The std of a joint fit of k unknowns and m material fields, (k + m,), raised where it has no sandwich.
+
+    With no more runs than unknowns the run-clustered sandwich (:func:`run_clustered_covariance`) has
+    no degrees of freedom left, and the Gauss–Newton std alone counts every effective Welch bin as
+    independent information on p1–p5 and the rest. On rig-example (8 runs, 11 unknowns) it gave p5
+    ±0.24 s/m against the hysteresis fit's ±4.3, and the truth lay 15 of those stds away (the joint p5
+    is 0.4 hysteresis stds from the hysteresis value: the spectra hardly move it). So there each
+    unknown's std is no smaller than what the fit had without the joint step: ``held_std`` (k,), the
+    fit with the material held (the sandwich and the material's conditioning in it), and
+    ``prior_std`` (m,), the material fit's own. All in the same (scaled) units.
+    """
+    if runs > joint_std.size:
+        return joint_std
+    return np.maximum(joint_std, np.concatenate([held_std, prior_std]))
+
+
 def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray) -> np.ndarray:
     """Std of the searched unknowns (``step`` > 0) of a fit on band statistics, from their misfit.
 
@@ -442,6 +459,12 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     std_z, _, parts = fit_std(rep_fd.jacobian, rep_fd.residuals, bins, corr, shift, runs=len(d.runs),
                               bins_per_run=d.weights.shape[1], conditioning=conditioning)
     std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
+    held_std = None
+    if coupling is not None and freed:
+        held_std = fit_std(fd.jacobian, fd.residuals, bins, corr, runs=len(d.runs), bins_per_run=d.weights.shape[1],
+                           conditioning=coupling.covariance())[0]
+        prior_std = np.array([coupling.std[coupling.fields.index(f)] for f in freed]) / rep_scale[k:]
+        std_z = joint_std_floor(std_z, held_std, prior_std, len(d.runs))
     all_fine = RailSimulator(fine_model, data, rep_spec, span, dt_s=fine.dt_s, float64=True) if (
         freed or len(data.runs) != len(fit_data.runs)) else fine
     with clock.stage(f"the spectra of the rail's {len(data.runs)} runs"):
@@ -489,6 +512,9 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
         info["joint_material"] = {
             "fields": list(freed), "iterations": rep_fd.iterations, "jacobians": rep_fd.jacobians,
             "cost": rep_fd.cost, "held_material_fit": dict(zip(names, map(float, fd.z * scale))),
+            "held_material_std": dict(zip(names, map(float, held_std * scale))),
+            "std_floor": "no sandwich with these runs: each std no smaller than the held fit's or the prior's"
+                         if len(d.runs) <= theta_all.size else None,
             "values": {f: {"hysteresis": float(coupling.values[coupling.fields.index(f)]), "joint": material[f],
                            "std": float(coupling.std[coupling.fields.index(f)]), "joint_std": float(sd)}
                        for f, sd in zip(freed, std_z[k:] * rep_scale[k:])}}

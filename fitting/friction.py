@@ -72,6 +72,8 @@ class RailRuns:
         runs: the runs, (B,).
         frequency_Hz: (F,); psd: measured PSD after run-in, (B, F); noise: floor per run, (B,);
         weights: bin weights (B, F); duration_s: record length simulated; run_in_s.
+        accel_m_s2: the measured acceleration from t = 0 (samples, B), where kept (a line's frequency
+            is read off it to a fraction of the Welch bins: :mod:`fitting.line_tuning`).
     """
 
     rail: str
@@ -82,6 +84,7 @@ class RailRuns:
     weights: np.ndarray
     duration_s: float
     run_in_s: float
+    accel_m_s2: np.ndarray | None = None
 
     @property
     def db(self) -> np.ndarray:
@@ -91,7 +94,8 @@ class RailRuns:
         """The runs where ``keep`` (B,) is true."""
         keep = np.asarray(keep, bool)
         return dataclasses.replace(self, runs=tuple(r for r, k in zip(self.runs, keep) if k), psd=self.psd[keep],
-                                   noise=self.noise[keep], weights=self.weights[keep])
+                                   noise=self.noise[keep], weights=self.weights[keep],
+                                   accel_m_s2=None if self.accel_m_s2 is None else self.accel_m_s2[:, keep])
 
     def gradient_fit_runs(self, fit_speed_from_m_s: float) -> RailRuns:
         """The runs a gradient fit uses: those at ``fit_speed_from_m_s`` and above, or all when fewer than two are."""
@@ -134,7 +138,7 @@ def prepare_rail(ds: Dataset, rail: str, run_in_s: float, band: tuple[float, flo
     psd = np.asarray(psd)
     noise = np.array([noise_floor_psd(a, fs) for a in records])
     mask = (freq >= band[0]) & (freq <= band[1])
-    return RailRuns(rail, runs, freq, psd, noise, bin_weights(psd, noise, mask), n / fs, run_in_s)
+    return RailRuns(rail, runs, freq, psd, noise, bin_weights(psd, noise, mask), n / fs, run_in_s, x)
 
 
 FRICTION_NAMES = ("mu0", "G_s_per_m", "H_m_per_N")
@@ -224,6 +228,14 @@ class RailSimulator:
         dtype, context = self.precision()
         with context:
             return np.asarray(self.psd(jnp.asarray(np.atleast_2d(theta), dtype)), float)
+
+    def records(self, theta) -> np.ndarray:
+        """Tracked-link acceleration from rest (samples, C·B), candidate-major, at candidates theta (C, k)."""
+        dtype, context = self.precision()
+        with context:
+            theta = jnp.atleast_2d(jnp.asarray(theta, dtype))
+            n = theta.shape[0] * len(self.data.runs)
+            return np.asarray(self._accel(self.spec.params(self.data.runs, theta), n, dtype), float)
 
     def _accel(self, p: ModelParams, n: int, dtype):
         """Tracked-link acceleration (samples, n) of n variants from rest."""

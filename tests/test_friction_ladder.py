@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from _small_rig import small_rig
 
 from fitting.friction import (
     ModelSpec,
@@ -27,25 +28,15 @@ from fitting.stages import StageClock
 from fitting.virtual_rig import run_id, write_virtual_dataset
 from jaxchain import FrictionParams, build_model, load_dataset, load_params
 from jaxchain.params import ParameterSet
-from jaxchain.rig import DEFAULT_RIG_PATH, Run
+from jaxchain.rig import Run
 from jaxchain.simulate import choose_time_step
 
-LINKS = 180
 DATA_DT_FACTOR = 0.5
 TOLERANCE = {"mu0": 0.03, "G_s_per_m": 0.10, "H_m_per_N": 0.30}
 """Issue 13's recovery targets on a positive-gradient rail."""
 
 CHI2_3_2SIGMA = 8.02
 """The 95.45 % point of χ² with 3 degrees of freedom: the joint region of (μ0, G, H) that ±2σ is for one."""
-
-
-def small_rig(path) -> str:
-    """The built-in rig with LINKS links: its four straights shortened so that the layout closes."""
-    text = DEFAULT_RIG_PATH.read_text(encoding="utf-8")
-    straight = (LINKS * 0.0335 - 2 * 1.5708 - 2 * 0.2033) / 4
-    text = text.replace("links = 540", f"links = {LINKS}").replace("length_m = 3.6354", f"length_m = {straight:.6f}")
-    path.write_text(text, encoding="utf-8")
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +150,12 @@ def test_joint_material_descent_corrects_a_material_off_by_its_std_and_the_frict
         return sum(((theta[n] - getattr(truth, n)) / (TOLERANCE[n] * getattr(truth, n))) ** 2 for n in names)
 
     assert friction_error(r) < 0.6 * friction_error(joint["held_material_fit"])
+    # 3 runs, more unknowns: no run-clustered sandwich, so no std below the held fit's or the material fit's
+    assert len(ds.runs) <= len(names) + len(joint["fields"]) and joint["std_floor"]
+    for n in names:
+        assert r["std"][n] >= joint["held_material_std"][n] > 0
+    for f, v in joint["values"].items():
+        assert v["joint_std"] >= v["std"] > 0
     assert set(parts["material_shifts"]) == set(ZENER_FIELDS)
     held = [f for f in ZENER_FIELDS if f not in joint["fields"]]  # their shifts make std_parts["material"]
     for name, sd in parts["material"].items():
