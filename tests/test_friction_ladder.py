@@ -154,7 +154,7 @@ def test_joint_material_descent_corrects_a_material_off_by_its_std_and_the_frict
     assert len(ds.runs) <= len(names) + len(joint["fields"]) and joint["std_floor"]
     for n in names:
         assert r["std"][n] >= joint["held_material_std"][n] > 0
-    for f, v in joint["values"].items():
+    for v in joint["values"].values():
         assert v["joint_std"] >= v["std"] > 0
     assert set(parts["material_shifts"]) == set(ZENER_FIELDS)
     held = [f for f in ZENER_FIELDS if f not in joint["fields"]]  # their shifts make std_parts["material"]
