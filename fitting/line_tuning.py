@@ -80,20 +80,32 @@ def line_phasor(x: np.ndarray, sample_rate_hz: float, f_hz: float) -> complex:
     return complex(np.sum(np.hanning(x.size) * x * np.exp(-2j * np.pi * f_hz * t)))
 
 
-def line_shifts(data: RailRuns, simulated: np.ndarray, expected_hz: np.ndarray, sample_rate_hz: float) -> np.ndarray:
-    """Per run, (f_record − f_model) / f_model of the line expected at ``expected_hz`` (B,), in the records
-    after run-in; ``simulated`` (samples, B) from t = 0 as ``data.accel_m_s2``, (B,)."""
+def after_run_in(data: RailRuns, simulated: np.ndarray, sample_rate_hz: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(simulated, measured) records after run-in, cut to one length, and the search half-width
+    :data:`SEARCH_RESOLUTIONS`/T (Hz); ``simulated`` (samples, C·B) from t = 0 as ``data.accel_m_s2``."""
     measured = data.accel_m_s2
     if measured is None:
         raise ValueError(f"rail {data.rail}: its records were not kept (RailRuns.accel_m_s2); a line cannot be "
                          "read off them")
     start = int(round(data.run_in_s * sample_rate_hz))
     n = min(simulated.shape[0], measured.shape[0])
-    search = SEARCH_RESOLUTIONS * sample_rate_hz / (n - start)
+    return simulated[start:n], measured[start:n], SEARCH_RESOLUTIONS * sample_rate_hz / (n - start)
+
+
+def expected_line_hz(model, data: RailRuns, current: RunModel, effect: str) -> np.ndarray:
+    """Where ``effect``'s line is in each run (B,) by its held fields (:data:`fitting.close_loop_judge.LINE_HZ`)."""
+    held = {f: getattr(current.effect_params, f) for f in REGISTRY[effect].held}
+    return np.array([LINE_HZ[effect](held, base_frequencies(r, model.rig)) for r in data.runs])
+
+
+def line_shifts(data: RailRuns, simulated: np.ndarray, expected_hz: np.ndarray, sample_rate_hz: float) -> np.ndarray:
+    """Per run, (f_record − f_model) / f_model of the line expected at ``expected_hz`` (B,), in the records
+    after run-in; ``simulated`` (samples, B) from t = 0 as ``data.accel_m_s2``, (B,)."""
+    simulated, measured, search = after_run_in(data, simulated, sample_rate_hz)
     shifts = []
     for b, f0 in enumerate(expected_hz):
-        model_hz = zoom_line_hz(simulated[start:n, b], sample_rate_hz, f0, search)
-        record_hz = zoom_line_hz(measured[start:n, b], sample_rate_hz, model_hz, search)
+        model_hz = zoom_line_hz(simulated[:, b], sample_rate_hz, f0, search)
+        record_hz = zoom_line_hz(measured[:, b], sample_rate_hz, model_hz, search)
         shifts.append((record_hz - model_hz) / model_hz)
     return np.array(shifts)
 
@@ -117,20 +129,13 @@ def tune_phase(model, data: RailRuns, current: RunModel, effect: str, field: str
     spec = current.spec(data.rail, FRICTION_NAMES + (field,))
     points = np.array([[*theta, start_phase], [*theta, start_phase + PHASE_PROBE_RAD]])
     span = np.vstack([np.append(theta * 1.05, np.pi), np.append(theta * 0.95, -np.pi)])
-    simulated = RailSimulator(model, data, spec, span, float64=True).records(points)
-    measured = data.accel_m_s2
-    if measured is None:
-        raise ValueError(f"rail {data.rail}: its records were not kept (RailRuns.accel_m_s2); a line's phase "
-                         "cannot be read off them")
-    first = int(round(data.run_in_s * fs))
-    n = min(simulated.shape[0], measured.shape[0])
-    held = {f: getattr(current.effect_params, f) for f in REGISTRY[effect].held}
+    simulated, measured, search = after_run_in(
+        data, RailSimulator(model, data, spec, span, float64=True).records(points), fs)
     steps, weights, used = [], [], []
-    for b, run in enumerate(data.runs):
-        expected = LINE_HZ[effect](held, base_frequencies(run, model.rig))
-        at, probe = simulated[first:n, b], simulated[first:n, len(data.runs) + b]
-        f = zoom_line_hz(at, fs, expected, SEARCH_RESOLUTIONS * fs / (n - first))
-        x0, x1, xr = (line_phasor(x, fs, f) for x in (at, probe, measured[first:n, b]))
+    for b, (run, expected) in enumerate(zip(data.runs, expected_line_hz(model, data, current, effect))):
+        at, probe = simulated[:, b], simulated[:, len(data.runs) + b]
+        f = zoom_line_hz(at, fs, expected, search)
+        x0, x1, xr = (line_phasor(x, fs, f) for x in (at, probe, measured[:, b]))
         turn = np.angle(x1 / x0)
         if abs(turn) < TURNING:
             continue
@@ -164,13 +169,11 @@ def tune_lines(model, data: RailRuns, current: RunModel, *, rounds: int = 2, log
             continue
         theta = np.array(current.friction[data.rail], float)
         start = value = float(getattr(current.effect_params, field))
-        base = [base_frequencies(r, model.rig) for r in data.runs]
         shifts: list[float] = []
         for _ in range(rounds):
             spec = current.spec(data.rail, FRICTION_NAMES)
             sim = RailSimulator(model, data, spec, np.stack([theta * 1.05, theta * 0.95]), float64=True)
-            held = {f: getattr(current.effect_params, f) for f in REGISTRY[effect].held}
-            expected = np.array([LINE_HZ[effect](held, b) for b in base])
+            expected = expected_line_hz(model, data, current, effect)
             per_run = line_shifts(data, sim.records(theta), expected, model.rig.sample_rate_hz)
             step = float(np.median(per_run))
             value *= 1.0 + step
