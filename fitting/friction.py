@@ -35,7 +35,16 @@ from tqdm.auto import tqdm
 
 from jaxchain.convergence import STAT_BANDS
 from jaxchain.effects import EFFECT_SCALE
-from jaxchain.engine import DEFAULT_CHUNK, chunk_layout, chunked_advance, initial_chunks, to_chunks, variant_mesh
+from jaxchain.engine import (
+    DEFAULT_CHUNK,
+    chunk_layout,
+    chunked_advance,
+    initial_chunks,
+    platform_chunk,
+    sharded_records,
+    to_chunks,
+    variant_mesh,
+)
 from jaxchain.errors import DatasetError
 from jaxchain.model import GRAVITY_M_S2, ChainModel
 from jaxchain.params import (
@@ -50,7 +59,7 @@ from jaxchain.params import (
 from jaxchain.resume import Fingerprint, ResumeState
 from jaxchain.rig import Dataset, Run
 from jaxchain.simulate import choose_time_step
-from jaxchain.stepper import StepperConfig, relaxation_is_small, simulate_records, time_step
+from jaxchain.stepper import StepperConfig, relaxation_is_small, time_step
 
 from ._lm import SPECTRAL, central_differences, gauss_newton_covariance, lm_host
 from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
@@ -199,8 +208,8 @@ class RailSimulator:
     envelope of rig-baseline still grows fourfold between 5 and 40 s), so a
     short record from a warmed-up state would not match them. A few variants
     (candidates × runs) run laid out (variants, segments), which vectorises
-    along the chain; many run as chunked ensembles over all devices
-    (:mod:`jaxchain.engine`).
+    along the chain, split over the devices; many run as chunked ensembles
+    over all devices (:mod:`jaxchain.engine`).
     """
 
     def __init__(self, model: ChainModel, data: RailRuns, spec: ModelSpec, theta_range: np.ndarray,
@@ -242,8 +251,8 @@ class RailSimulator:
         ts = self.time_step(dtype)
         if n < DEFAULT_CHUNK:
             p = jax.tree_util.tree_map(lambda x: x[:, None], p)  # broadcast against (variants, segments)
-            return simulate_records(self.model, self.cfg[1], ts, p, n, self.samples, dtype)["accel_m_s2"]
-        chunk, chunks = chunk_layout(n, DEFAULT_CHUNK, self.mesh.size)
+            return sharded_records(self.model, self.cfg[1], ts, p, n, self.samples, dtype, self.mesh)
+        chunk, chunks = chunk_layout(n, platform_chunk(n, self.mesh.size), self.mesh.size)
         state = initial_chunks(self.model, chunk, chunks, ts.sections, dtype)
         _, rec = chunked_advance(self.model, self.cfg[0], self.samples - 1, self.mesh)(
             ts, to_chunks(p, chunk, chunks, dtype), state, 0)

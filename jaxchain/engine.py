@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .model import ChainModel
 from .params import ModelParams
-from .stepper import ChainState, StepperConfig, TimeStep, advance, initial_state
+from .stepper import ChainState, StepperConfig, TimeStep, advance, initial_state, simulate_records
 
 try:  # jax ≥ 0.7 exports shard_map at the top level
     from jax import shard_map as _shard_map
@@ -51,13 +51,14 @@ def variant_mesh(devices=None) -> Mesh:
 def chunk_layout(batch: int, chunk: int, n_devices: int) -> tuple[int, int]:
     """(chunk size, number of chunks) covering ``batch`` variants, chunks divisible by devices.
 
-    The chunk size is a multiple of :data:`LANES` (padding variants repeat the last one).
+    Each device gets the fewest chunks of at most ``chunk`` variants that hold its share, all of one
+    size: 176 variants on 2 devices with ``chunk`` 64 run as 4 chunks of 48 (192 simulated), not of 64
+    (256), 1.36× faster (``benchmarks/chunk_width.py``). The chunk size is a multiple of :data:`LANES` (padding variants repeat the last one).
     """
-    chunk = max(1, min(chunk, -(-batch // n_devices)))
-    chunk = -(-chunk // LANES) * LANES
-    chunks = -(-batch // chunk)
-    chunks = -(-chunks // n_devices) * n_devices
-    return chunk, chunks
+    share = -(-batch // n_devices)
+    per_device = -(-share // max(1, min(chunk, share)))
+    size = -(-share // per_device)
+    return -(-size // LANES) * LANES, per_device * n_devices
 
 
 def to_chunks(p: ModelParams, chunk: int, chunks: int, dtype) -> ModelParams:
@@ -75,6 +76,30 @@ def initial_chunks(model: ChainModel, chunk: int, chunks: int, sections: int, dt
     """The rest state of every chunk, leaves with a leading (chunks,) axis."""
     one = initial_state(model, chunk, sections, dtype, link_axis=0)
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (chunks,) + x.shape), one)
+
+
+def sharded_records(model: ChainModel, cfg: StepperConfig, ts: TimeStep, p: ModelParams, batch: int,
+                    samples: int, dtype, mesh: Mesh) -> jax.Array:
+    """Tracked-link acceleration (samples, B) of a few variants laid out (variants, segments), the B
+    variants split evenly over the mesh's devices (one device, or B not divisible: all on one).
+
+    A batch too small for chunks (a fit's eight runs) vectorises along the chain; on one CPU device it
+    keeps one core busy. Split over two (one per core), 8 and 16 variants of the full chain in float64
+    with two extensions ran 1.4–2.2× faster, 32 variants 1.1× (``benchmarks/chunk_width.py``).
+
+    Args:
+        cfg: link_axis 1; p: leaves shaped (B, 1).
+    """
+    devices = mesh.devices.size
+    if devices == 1 or batch % devices:
+        return simulate_records(model, cfg, ts, p, batch, samples, dtype)["accel_m_s2"]
+
+    def local(q):
+        return simulate_records(model, cfg, ts, q, batch // devices, samples, dtype)["accel_m_s2"]
+
+    # check_vma off: the rest state is built inside, the same on every device, then varies with q
+    return _shard_map(local, mesh=mesh, in_specs=(PartitionSpec("variants"),),
+                      out_specs=PartitionSpec(None, "variants"), check_vma=False)(p)
 
 
 @functools.lru_cache(maxsize=64)
