@@ -53,7 +53,8 @@ def chunk_layout(batch: int, chunk: int, n_devices: int) -> tuple[int, int]:
 
     Each device gets the fewest chunks of at most ``chunk`` variants that hold its share, all of one
     size: 176 variants on 2 devices with ``chunk`` 64 run as 4 chunks of 48 (192 simulated), not of 64
-    (256), 1.36× faster (``benchmarks/chunk_width.py``). The chunk size is a multiple of :data:`LANES` (padding variants repeat the last one).
+    (256), 1.36× faster (``benchmarks/chunk_width.py``). The chunk size is a multiple of :data:`LANES`
+    (padding variants repeat the last one).
     """
     share = -(-batch // n_devices)
     per_device = -(-share // max(1, min(chunk, share)))
