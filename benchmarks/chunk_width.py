@@ -1,14 +1,15 @@
-"""How a fit's batches are laid out on the CPU devices: few variants split over devices, chunk widths.
+"""How a fit's batches are laid out on the CPU devices: few variants split over devices, balanced chunks.
 
-    python benchmarks/chunk_width.py [--samples 200] [--segment-links 1] [--float32]
+    python benchmarks/chunk_width.py [--samples 200] [--segment-links 1] [--float32] [--no-effects]
 
-On the bundled rig (full chain by default, float64 as the fine fit runs it), in one process with one
-JAX CPU device per core, it times (median of 3 calls after compilation) and prints as ratios:
+On the bundled rig (full chain by default, float64 as the fine fit runs it; with rig-example's two
+extensions, maxwell2 and drive_ripple, unless ``--no-effects``), in one process with one JAX CPU
+device per core, it times (median of 3 calls after compilation) and prints as ratios:
 
 * a fit's few variants (B = 8, 16, 32: runs × candidates) laid out (variants, segments), on one device
   (``simulate_records``) against split over all (``jaxchain.engine.sharded_records``);
-* a Jacobian's batch (B = 64, 176: 2k perturbed candidates × 8 runs) in chunks of at most 32 and 64
-  variants (``chunk_layout``'s balanced chunks), per simulated variant.
+* a joint Jacobian's batch (B = 176: 2 × 11 perturbed candidates × 8 runs) in
+  :func:`jaxchain.engine.chunk_layout`'s balanced chunks of at most 64 variants against 4 chunks of 64.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def main() -> None:
         return jax.tree_util.tree_map(lambda *x: jnp.asarray(np.stack(x), dtype), *runs)
 
     with jax.enable_x64(not args.float32):
-        ts, h, _ = run_time_step(model, batch(1), None, dtype)
+        ts, _, _ = run_time_step(model, batch(1), None, dtype)
         one_axis = StepperConfig(link_axis=1, effects=effects)
         for n in (8, 16, 32):
             p = jax.tree_util.tree_map(lambda x: x[:, None], batch(n))
@@ -84,6 +85,7 @@ def main() -> None:
             times[name] = median_s(fn, ts, to_chunks(p, chunk, chunks, dtype), state, 0)
             print(f"B = {n} in {name}: {chunks} × {chunk} simulated, {times[name]:.3f} s")
         print(f"B = {n}: balanced chunks faster by {times['chunks of 64 and padding'] / times['balanced chunks']:.2f}")
+
 
 if __name__ == "__main__":
     main()
