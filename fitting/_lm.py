@@ -234,9 +234,33 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
     return HostDescent(theta[pick], float(cost[pick]), jac[pick], np.asarray(saved["start_costs"]), iteration)
 
 
-def central_differences(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, step: np.ndarray,
-                        centre: bool = False):
-    """Central-difference Jacobian of a batched host function, every point in one call of ``f``.
+@dataclasses.dataclass(frozen=True)
+class Secants:
+    """Central differences and the points they were taken at (:func:`secants`).
+
+    Attributes:
+        jacobian: J, shape (C, R, k), non-finite entries 0.
+        points: the perturbed points x ± step, shape (C, P, k) (P = 2 × the moved entries).
+        residuals: f at them, shape (C, P, R).
+    """
+
+    jacobian: np.ndarray
+    points: np.ndarray
+    residuals: np.ndarray
+
+    def best_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Of every centre's perturbed points the one with the lowest sum of squares: (θ (C, k), its
+        residuals (C, R), that sum (C,), ∞ where not finite)."""
+        costs = np.sum(self.residuals**2, axis=-1)
+        costs = np.where(np.isfinite(costs), costs, np.inf)
+        best = np.argmin(costs, axis=1)
+        rows = np.arange(len(best))
+        return self.points[rows, best], self.residuals[rows, best], costs[rows, best]
+
+
+def secants(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, step: np.ndarray, centre: bool = False):
+    """Central-difference Jacobian of a batched host function, every point in one call of ``f``, with the
+    points and their values (a descent may take the best of them: they are simulated already).
 
     Args:
         f: (N, k) → (N, R).
@@ -245,7 +269,7 @@ def central_differences(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, st
         centre: also evaluate ``f`` at ``x`` itself, in the same call.
 
     Returns:
-        J (C, R, k), non-finite entries 0; with ``centre`` the pair (f(x) (C, R), J).
+        :class:`Secants`; with ``centre`` the pair (f(x) (C, R), :class:`Secants`).
     """
     x = np.atleast_2d(np.asarray(x, float))
     step = np.broadcast_to(np.asarray(step, float), x.shape[1:])
@@ -257,7 +281,15 @@ def central_differences(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, st
     r = values.reshape(len(x), 2, on.size, -1)
     jac = np.zeros((len(x), r.shape[-1], x.shape[1]))
     jac[:, :, on] = np.nan_to_num(np.moveaxis((r[:, 0] - r[:, 1]) / (2 * step[on][None, :, None]), 1, 2))
-    return (at_x, jac) if centre else jac
+    out = Secants(jac, points.reshape(len(x), -1, x.shape[1]), values.reshape(len(x), 2 * on.size, -1))
+    return (at_x, out) if centre else out
+
+
+def central_differences(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, step: np.ndarray,
+                        centre: bool = False):
+    """:func:`secants`' Jacobian J (C, R, k) alone; with ``centre`` the pair (f(x) (C, R), J)."""
+    out = secants(f, x, step, centre)
+    return (out[0], out[1].jacobian) if centre else out.jacobian
 
 
 def gauss_newton_covariance(jacobian: np.ndarray, rss: float, n_obs: int, active: np.ndarray | None = None):

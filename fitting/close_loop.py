@@ -125,8 +125,10 @@ class CloseLoopConfig:
     faithful_fit: bool = True
     """After selection, refit every rail's friction with the accepted effects' parameters on the faithful
     model (:mod:`fitting.close_loop_faithful`): the reported ``fitted`` are its values."""
-    faithful_iterations: int = 6
-    """Broyden iterations of the faithful fit after its one central-difference Jacobian."""
+    faithful_iterations: int = 12
+    """Iterations of the faithful fit's fine descent (:func:`fitting.fidelity.broyden_descent`), as many as
+    ``fit-friction``'s fine stage: with 6 the descent on rig-example ended mid-descent, its cost still
+    falling 10 % an iteration; it stops earlier on its own convergence test."""
     fixed_line_nuisance: bool = True
     """In the faithful fit, offer the strongest line fixed in Hz a drive speed ripple at its frequency as a
     nuisance, kept where it explains the bins away from the lines (:mod:`fitting.close_loop_nuisance`);

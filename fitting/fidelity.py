@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from jaxchain.resume import ResumeState
 from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
 
-from ._lm import SPECTRAL, central_differences, damped_step, gauss_newton_covariance
+from ._lm import SPECTRAL, Secants, central_differences, damped_step, gauss_newton_covariance
 from .spectra import level_db
 from .stages import StageClock
 
@@ -56,9 +56,14 @@ class FineDescent:
     jacobians: int = 1
 
 
+WIDEN_AFTER_REFUSALS = 2
+"""Refused steps in a row (λ then 16× what it was) after which :func:`broyden_descent` widens its secants."""
+
+
 def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, state: ResumeState | None = None,
                     key: str = "fine", progress: bool = False, label: str = "fine descent", refresh_every: int = 0,
-                    cost_rtol: float = 0.0, std=None, std_fraction: float = 0.1) -> FineDescent:
+                    cost_rtol: float = 0.0, std=None, std_fraction: float = 0.1,
+                    jacobian0: np.ndarray | None = None, wider=None) -> FineDescent:
     """Levenberg–Marquardt from ``z0`` with true Jacobians and Broyden's rank-one updates between them.
 
     The fine model costs 14× the coarse one per simulation and its central-difference Jacobian 2k
@@ -71,9 +76,21 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
     step the data cannot tell from zero.  λ follows :data:`fitting._lm.SPECTRAL`.  The state (z, λ,
     cost, r, J) is kept in ``state[key]`` after every iteration, so a rerun resumes where it stopped.
 
+    On a cost textured on the secants' scale the damped steps are refused however short they are
+    (rig-example, docs/close-loop.md).  So after :data:`WIDEN_AFTER_REFUSALS` refused steps in a row,
+    the descent goes on with ``wider`` (if given), wider secants, from a fresh one at the point.  When a
+    Jacobian comes as :class:`fitting._lm.Secants` (``wider``'s do), its 2k points are points of the
+    cost too, simulated already: if the best of them is lower than the current point, the descent moves
+    there (its J, taken about the old point, counts as updated, so a refused step renews it).  A move
+    after the last fresh Jacobian reopens the descent, so the end point is never worse than a point it
+    has simulated.  A fresh J is never simulated twice at one point: the one taken there is reused.
+
     Args:
-        residuals: z (1, k) → r (1, R); jacobian: z (1, k) → (1, R, k).
+        residuals: z (1, k) → r (1, R); jacobian: z (1, k) → (1, R, k), or → :class:`fitting._lm.Secants`.
         z0: start, (k,).
+        jacobian0: the first J (R, k) when one is known already (a joint descent's secants), taken as a
+            fresh one; later fresh ones come from ``jacobian``.
+        wider: z (1, k) → :class:`fitting._lm.Secants` over wider steps, or None.
 
     Returns:
         the end point; its Jacobian is a fresh one when ``refresh_every`` > 0 (taken at the end if
@@ -81,58 +98,94 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
     """
     rule = SPECTRAL
     saved = None if state is None else state.get(key)
-    if saved is None:
-        z = np.asarray(z0, float)[None]
-        r = residuals(z)
-        saved = {"z": z[0].tolist(), "lam": rule.initial, "cost": float(np.sum(r**2)), "r": r[0].tolist(),
-                 "J": jacobian(z)[0].tolist(), "iteration": 0, "stopped": False, "updates": 0, "jacobians": 1}
-        if state is not None:
-            state[key] = saved
-    z, r, J = (np.asarray(saved[k], float) for k in ("z", "r", "J"))
-    lam, cost, it, stopped = float(saved["lam"]), float(saved["cost"]), int(saved["iteration"]), saved["stopped"]
-    updates, jacobians = int(saved.get("updates", 0)), int(saved.get("jacobians", 1))
+    z, r, J = np.asarray(z0, float), np.zeros(0), np.zeros(0)
+    lam, cost, it, stopped, updates, jacobians = rule.initial, np.inf, 0, False, 0, 0
+    fresh_at, J_fresh = np.zeros(0), np.zeros(0)  # where the last fresh J was taken, and that J
+    refused, wide = 0, False  # refused steps in a row; whether the descent has gone on with ``wider``
 
     def keep():
         if state is not None:
             state[key] = {"z": z.tolist(), "lam": lam, "cost": cost, "r": r.tolist(), "J": J.tolist(),
-                          "iteration": it, "stopped": stopped, "updates": updates, "jacobians": jacobians}
+                          "iteration": it, "stopped": stopped, "updates": updates, "jacobians": jacobians,
+                          "fresh_at": fresh_at.tolist(), "J_fresh": J_fresh.tolist(), "refused": refused,
+                          "wide": wide}
 
-    def fresh():
-        nonlocal J, updates, jacobians
-        J, updates, jacobians = jacobian(z[None])[0], 0, jacobians + 1
+    def fresh(move: bool) -> bool:
+        """A fresh J at z; with ``move``, go to the best secant point if it is lower. True if it moved.
+
+        At the point of the last fresh J that one is taken again (the simulations are deterministic)."""
+        nonlocal J, J_fresh, fresh_at, updates, jacobians, z, r, cost
+        updates = 0
+        if fresh_at.shape == z.shape and np.array_equal(fresh_at, z):
+            J = J_fresh
+            return False
+        out = (wider if wide else jacobian)(z[None])
+        jacobians += 1
+        J = out.jacobian[0] if isinstance(out, Secants) else np.asarray(out)[0]
+        J_fresh, fresh_at = J, z
+        if not isinstance(out, Secants):
+            return False
+        point, r_p, cost_p = (a[0] for a in out.best_points())
+        if not (move and cost_p < cost):
+            return False
+        z, r, cost, updates = point, r_p, float(cost_p), 1
+        return True
+
+    if saved is None:
+        r = residuals(z[None])[0]
+        cost = float(np.sum(r**2))
+        if jacobian0 is None:
+            fresh(move=True)
+        else:
+            J, jacobians = np.asarray(jacobian0, float), 1
+        keep()
+    else:
+        z, r, J = (np.asarray(saved[k], float) for k in ("z", "r", "J"))
+        lam, cost, it, stopped = float(saved["lam"]), float(saved["cost"]), int(saved["iteration"]), saved["stopped"]
+        updates, jacobians = int(saved.get("updates", 0)), int(saved.get("jacobians", 1))
+        fresh_at, J_fresh = (np.asarray(saved.get(k, []), float) for k in ("fresh_at", "J_fresh"))
+        refused, wide = int(saved.get("refused", 0)), bool(saved.get("wide", False))
 
     bar = tqdm(total=iterations, initial=it, desc=label, disable=not progress, leave=False)
-    while it < iterations and not stopped:
-        stale = updates > 0  # J has had Broyden updates since its last evaluation
-        with jax.enable_x64(True):
-            step = np.asarray(damped_step(jnp.asarray(J[None]), jnp.asarray(r[None]), jnp.asarray([lam]),
-                                          jnp.ones(len(z)), rule))[0]
-        r_t = residuals((z + step)[None])[0]
-        cost_t = float(np.sum(r_t**2)) if np.all(np.isfinite(r_t)) else np.inf
-        if np.isfinite(cost_t) and step @ step > 0:
-            J = J + np.outer(r_t - r - J @ step, step) / (step @ step)
-            updates += 1
-        accepted = cost_t < cost
-        small = bool(np.linalg.norm(step) < rule.step_tol)
-        if accepted:
-            small |= cost - cost_t < cost_rtol * cost
-            if std is not None:
-                small |= bool(np.all(np.abs(step) < std_fraction * std(J, r_t)))
-            z, r, cost, lam = z + step, r_t, cost_t, lam * rule.accept
-        else:
-            lam *= rule.reject
-        it += 1
-        stopped = small
-        if refresh_every > 0 and not stopped and (updates >= refresh_every or (stale and not accepted)):
-            fresh()
-        keep()
-        bar.update(1)
-    bar.close()
-    if refresh_every > 0 and updates:
+    while True:
+        while it < iterations and not stopped:
+            stale = updates > 0  # J has had Broyden updates since its last evaluation
+            with jax.enable_x64(True):
+                step = np.asarray(damped_step(jnp.asarray(J[None]), jnp.asarray(r[None]), jnp.asarray([lam]),
+                                              jnp.ones(len(z)), rule))[0]
+            r_t = residuals((z + step)[None])[0]
+            cost_t = float(np.sum(r_t**2)) if np.all(np.isfinite(r_t)) else np.inf
+            if np.isfinite(cost_t) and step @ step > 0:
+                J = J + np.outer(r_t - r - J @ step, step) / (step @ step)
+                updates += 1
+            accepted = cost_t < cost
+            small = bool(np.linalg.norm(step) < rule.step_tol)
+            if accepted:
+                small |= cost - cost_t < cost_rtol * cost
+                if std is not None:
+                    small |= bool(np.all(np.abs(step) < std_fraction * std(J, r_t)))
+                z, r, cost, lam, refused = z + step, r_t, cost_t, lam * rule.accept, 0
+            else:
+                lam, refused = lam * rule.reject, refused + 1
+            it += 1
+            stopped = small
+            if wider is not None and not wide and refused >= WIDEN_AFTER_REFUSALS and not stopped:
+                wide, fresh_at = True, np.zeros(0)
+                fresh(move=True)
+            elif refresh_every > 0 and not stopped and (updates >= refresh_every or (stale and not accepted)):
+                fresh(move=True)
+            keep()
+            bar.update(1)
+        if refresh_every <= 0 or not updates:
+            break
         if progress:
             tqdm.write(f"{label}: a fresh Jacobian at the end …", file=sys.stderr)
-        fresh()
+        moved = fresh(move=it < iterations)
+        stopped = stopped and not moved
         keep()
+        if not moved:
+            break
+    bar.close()
     return FineDescent(z, cost, r, J, it, jacobians)
 
 
@@ -358,6 +411,13 @@ def comparison_models(coarse, fine) -> list:
     return [out[k] for k in sorted(out, reverse=True)]
 
 
+WIDE_JACOBIAN_STEP = 0.3
+"""The wider secants' step in scaled unknowns (3× :data:`fitting.friction.JACOBIAN_STEP`) that the fine
+descent goes on with when its steps are refused (:func:`broyden_descent`).  Where rig-example's faithful
+descent stopped short (H +16 %, rail A, the full chain), the secants over ±0.1 gave diag JᵀJ
+3 580–5 756, dominated by the cost's texture, and every step was refused; over ±0.3 they gave 32–335,
+and the point at H − 0.3 was lower (17.75 against 18.90), on the way to the truth (docs/close-loop.md)."""
+
 FINE_REFRESH = 3
 """Broyden updates between fresh fine Jacobians (and a fresh one after a refused step on an updated one)."""
 
@@ -416,6 +476,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"], float64=True)
     clock.label = label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)} float64"
     res, jac = scaled_residuals(fine, prior, prior_weight)
+    wide_jac = scaled_residuals(fine, prior, prior_weight, step=WIDE_JACOBIAN_STEP, with_points=True)[1]
     with clock.stage(f"the fine cost of {len(candidates)} start(s)"):
         chosen = fine_start(res, candidates / scale, state)
     z0 = np.asarray(chosen["candidates"][chosen["best"]])
@@ -424,7 +485,8 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     with clock.stage("descent (a first Jacobian, then one simulation per iteration)"):
         fd = broyden_descent(res, jac, z0, iterations=iterations, state=state, key="fine", progress=progress,
                              label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL,
-                             std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION)
+                             std=lambda J, r: fit_std(J, r, bins, corr)[0], std_fraction=FINE_STD_FRACTION,
+                             wider=wide_jac)
     theta = fd.z * scale
     with clock.stage("the material's conditioning"):
         coupling = None if not material_std else material_conditioning(

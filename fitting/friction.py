@@ -61,7 +61,7 @@ from jaxchain.rig import Dataset, Run
 from jaxchain.simulate import choose_time_step
 from jaxchain.stepper import StepperConfig, relaxation_is_small, time_step
 
-from ._lm import SPECTRAL, central_differences, gauss_newton_covariance, lm_host
+from ._lm import SPECTRAL, central_differences, gauss_newton_covariance, lm_host, secants
 from .spectra import SEGMENT_S, bin_weights, noise_floor_psd, spectral_residuals, welch_psd
 
 MATERIAL_SCALE = {"p1_N_per_m": 1e4, "p2_N_per_m": 1e4, "p3_Ns_per_m": 1e4, "p4_per_m": 10.0, "p5_s_per_m": 10.0}
@@ -341,13 +341,14 @@ def scaled_spectral_residuals(sim: RailSimulator, z):
 
 
 def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight=0.0,
-                     step: float = JACOBIAN_STEP):
+                     step: float | np.ndarray = JACOBIAN_STEP, with_points: bool = False):
     """(residuals, Jacobian) of the scaled unknowns z = θ/scale, host functions in float64 NumPy.
 
     residuals: z (C, k) → weighted dB spectral residuals of every run (C, R) (R = runs × bins, then the
     prior's k entries √w·(z − prior/scale) if any weight ``prior_weight`` (a number, or one per
     unknown (k,)) is > 0); Jacobian: z (C, k) → (C, R, k), central differences with ``step``
-    (:data:`JACOBIAN_STEP`) in every unknown, the 2k·C points in one simulation, non-finite entries 0.
+    (:data:`JACOBIAN_STEP`; a number, or one per unknown (k,)), the 2k·C points in one simulation,
+    non-finite entries 0 — with ``with_points`` the :class:`fitting._lm.Secants` (J and the points' residuals).
     """
     scale = sim.spec.scale
     k = len(scale)
@@ -368,7 +369,10 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
         with context:
             return np.asarray(resid_j(jnp.asarray(z, dtype)), float)
 
-    return residuals, lambda z: central_differences(residuals, z, np.full(k, step))
+    steps = np.broadcast_to(np.asarray(step, float), (k,))
+    if with_points:
+        return residuals, lambda z: secants(residuals, z, steps)
+    return residuals, lambda z: central_differences(residuals, z, steps)
 
 
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,

@@ -184,15 +184,7 @@ def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[st
     J0 = np.vstack([np.hstack([descent.jacobian[:spectral], coupling.columns[:, idx]]),
                     np.diag(np.sqrt(weight))])
     z0 = np.concatenate([descent.z, values / scale[k:]])
-    first = [state is None or state.get("joint_material") is None]  # a resumed descent has its own J
-
-    def jacobian(z):  # the secants at the start, fresh central differences after
-        if first[0]:
-            first[0] = False
-            return J0[None]
-        return jac(z)
-
-    fd = broyden_descent(res, jacobian, z0, iterations=JOINT_ITERATIONS, state=state, key="joint_material",
+    fd = broyden_descent(res, jac, z0, iterations=JOINT_ITERATIONS, state=state, key="joint_material",
                          progress=progress, label=label, refresh_every=FINE_REFRESH, cost_rtol=FINE_COST_RTOL, std=std,
-                         std_fraction=FINE_STD_FRACTION)
+                         std_fraction=FINE_STD_FRACTION, jacobian0=J0)
     return spec_j, fd

@@ -202,6 +202,73 @@ def test_broyden_descent_with_fresh_jacobians_reaches_a_nonlinear_optimum_and_st
     assert np.abs(remaining_step(out.jacobian, out.residuals)).max() < 0.1 * std(out.jacobian, out.residuals).min()
 
 
+def test_secants_best_points_are_the_lowest_perturbed_points_and_skip_non_finite_ones():
+    from fitting._lm import secants
+
+    def f(x):  # (N, 2) → (N, 2); not finite where x_0 > 1
+        r = np.stack([x[:, 0] - 0.7, 2 * x[:, 1] + 0.1], axis=1)
+        return np.where(x[:, :1] > 1.0, np.nan, r)
+
+    x = np.array([[0.5, 0.0], [0.9, 0.0]])
+    out = secants(f, x, np.array([0.2, 0.3]))
+    assert out.points.shape == (2, 4, 2) and out.residuals.shape == (2, 4, 2)
+    np.testing.assert_allclose(out.residuals, f(out.points.reshape(-1, 2)).reshape(2, 4, 2))
+    point, r, cost = out.best_points()
+    for c in range(2):  # by brute force over the four points ±0.2, ±0.3 of each centre
+        costs = [np.sum(f(p[None]) ** 2) for p in out.points[c]]
+        costs = [v if np.isfinite(v) else np.inf for v in costs]
+        np.testing.assert_allclose(point[c], out.points[c][int(np.argmin(costs))])
+        assert cost[c] == pytest.approx(min(costs)) and np.all(np.isfinite(r[c]))
+    np.testing.assert_allclose(point[0], [0.7, 0.0])  # x_0 + 0.2 lands on the zero of the first residual
+
+
+@pytest.mark.parametrize("period", [0.15, 0.25, 0.3])
+def test_broyden_descent_with_secant_points_ends_at_the_lowest_point_it_simulated(period):
+    """On a rippled cost a secant point can be lower than where the damped steps lead; with
+    :class:`fitting._lm.Secants` the descent never ends above a point it has simulated (without them
+    it can: the last case's plain descent ends above one of its own secant points)."""
+    from fitting._lm import central_differences, secants
+
+    seen = []
+
+    def res(z):  # (N, 2) → (N, 4): a quadratic bowl at (3, −1) with a ripple of ``period`` on it
+        r = np.concatenate([z - np.array([3.0, -1.0]), np.sin(2 * np.pi * z / period)], axis=1)
+        seen.extend(np.sum(r**2, axis=1))
+        return r
+
+    step = np.full(2, 0.3)
+    z0 = np.zeros(2) if period == 0.3 else np.full(2, 0.5)
+    out = broyden_descent(res, lambda z: secants(res, z, step), z0, iterations=60, refresh_every=3)
+    assert out.iterations < 60 and out.cost == pytest.approx(min(seen), rel=1e-12)
+    assert out.cost == pytest.approx(np.sum(res(out.z[None]) ** 2))
+    if period == 0.3:
+        seen.clear()
+        plain = broyden_descent(res, lambda z: central_differences(res, z, step), z0, iterations=60, refresh_every=3)
+        assert plain.cost > 2 * min(seen)
+
+
+def test_broyden_descent_widens_its_secants_when_its_steps_are_refused():
+    """A Jacobian whose slopes are wrong (here: of the wrong sign, as texture can make narrow secants)
+    gives steps that are refused however damped; after WIDEN_AFTER_REFUSALS of them the descent goes on
+    with the wider secants and reaches the least-squares optimum, which it does not without them."""
+    from fitting._lm import secants
+    from fitting.fidelity import WIDEN_AFTER_REFUSALS
+
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(30, 3))
+    y = A @ np.array([1.0, -0.5, 2.0]) + rng.normal(scale=0.05, size=30)
+    res = lambda z: z @ A.T - y[None]  # noqa: E731
+    wrong = lambda z: -A[None]  # noqa: E731
+    best = np.linalg.lstsq(A, y, rcond=None)[0]
+    stuck = broyden_descent(res, wrong, np.zeros(3), iterations=12, refresh_every=1)  # J renewed after each step
+    assert stuck.cost == pytest.approx(np.sum(y**2))  # every step refused
+    out = broyden_descent(res, wrong, np.zeros(3), iterations=12, refresh_every=1,
+                          wider=lambda z: secants(res, z, np.full(3, 0.3)))
+    np.testing.assert_allclose(out.z, best, atol=1e-6)
+    np.testing.assert_allclose(out.jacobian, A, atol=1e-9)  # the end point's Jacobian is the wide one
+    assert out.jacobians >= 2 and out.iterations > WIDEN_AFTER_REFUSALS  # the narrow one, then wide ones
+
+
 @pytest.mark.parametrize("refresh", [0, 2])
 def test_broyden_descent_resumes_where_it_was_interrupted(tmp_path, refresh):
     rng = np.random.default_rng(5)
