@@ -230,5 +230,5 @@ def _rail_info(rail: str, names, theta_c: np.ndarray, res: FineResult, kind: str
             "std": value(res.std), "pm_2sigma": value(2 * res.std), "reduced": value(theta_c),
             "reduced_minus_faithful": value(theta_c - res.theta), "model": res.info["reporting_model"],
             "dt_s": res.info["reporting_dt_s"], "step": res.info["step"], "stage_s": res.info.get("stage_s", {}),
-            "iterations": res.info.get("fine_iterations")} | (
+            "iterations": res.info.get("fine_iterations"), "widened_secants": res.info.get("fine_widened")} | (
                 {"joint_material": res.info["joint_material"]} if "joint_material" in res.info else {})

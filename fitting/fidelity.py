@@ -45,7 +45,8 @@ class FineDescent:
 
     Attributes:
         z: the end point in scaled unknowns (k,); cost: its sum of squares;
-        residuals: (R,) and jacobian: (R, k) there; iterations: done; jacobians: true Jacobians evaluated.
+        residuals: (R,) and jacobian: (R, k) there; iterations: done; jacobians: true Jacobians evaluated;
+        widened: whether it went on with wider secants (``wider``).
     """
 
     z: np.ndarray
@@ -54,6 +55,7 @@ class FineDescent:
     jacobian: np.ndarray
     iterations: int
     jacobians: int = 1
+    widened: bool = False
 
 
 WIDEN_AFTER_REFUSALS = 2
@@ -171,6 +173,8 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
             stopped = small
             if wider is not None and not wide and refused >= WIDEN_AFTER_REFUSALS and not stopped:
                 wide, fresh_at = True, np.zeros(0)
+                if progress:
+                    tqdm.write(f"{label}: {refused} steps refused in a row: wider secants …", file=sys.stderr)
                 fresh(move=True)
             elif refresh_every > 0 and not stopped and (updates >= refresh_every or (stale and not accepted)):
                 fresh(move=True)
@@ -186,7 +190,7 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         if not moved:
             break
     bar.close()
-    return FineDescent(z, cost, r, J, it, jacobians)
+    return FineDescent(z, cost, r, J, it, jacobians, wide)
 
 
 def welch_noise(samples: int, segment: int) -> tuple[float, float]:
@@ -553,6 +557,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     info = {"coarse_model": _label(coarse_sim.model, coarse_sim.dt_s), "reporting_model": _label(fine_model, fine.dt_s),
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
             "stage_s": clock.seconds, "fine_iterations": fd.iterations, "fine_jacobians": fd.jacobians,
+            "fine_widened": fd.widened,
             "fine_cost": fd.cost,
             "fine_start": {"candidates": [dict(zip(names, map(float, c * scale)))
                                           for c in np.asarray(chosen["candidates"])],

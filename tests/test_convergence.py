@@ -261,12 +261,12 @@ def test_broyden_descent_widens_its_secants_when_its_steps_are_refused():
     wrong = lambda z: -A[None]  # noqa: E731
     best = np.linalg.lstsq(A, y, rcond=None)[0]
     stuck = broyden_descent(res, wrong, np.zeros(3), iterations=12, refresh_every=1)  # J renewed after each step
-    assert stuck.cost == pytest.approx(np.sum(y**2))  # every step refused
+    assert stuck.cost == pytest.approx(np.sum(y**2)) and not stuck.widened  # every step refused
     out = broyden_descent(res, wrong, np.zeros(3), iterations=12, refresh_every=1,
                           wider=lambda z: secants(res, z, np.full(3, 0.3)))
     np.testing.assert_allclose(out.z, best, atol=1e-6)
     np.testing.assert_allclose(out.jacobian, A, atol=1e-9)  # the end point's Jacobian is the wide one
-    assert out.jacobians >= 2 and out.iterations > WIDEN_AFTER_REFUSALS  # the narrow one, then wide ones
+    assert out.widened and out.jacobians >= 2 and out.iterations > WIDEN_AFTER_REFUSALS  # narrow, then wide
 
 
 @pytest.mark.parametrize("refresh", [0, 2])
