@@ -118,7 +118,7 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         At the point of the last fresh J that one is taken again (the simulations are deterministic)."""
         nonlocal J, J_fresh, fresh_at, updates, jacobians, z, r, cost
         updates = 0
-        if fresh_at.shape == z.shape and np.array_equal(fresh_at, z):
+        if np.array_equal(fresh_at, z):
             J = J_fresh
             return False
         out = (wider if wide else jacobian)(z[None])

@@ -341,14 +341,14 @@ def scaled_spectral_residuals(sim: RailSimulator, z):
 
 
 def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight=0.0,
-                     step: float | np.ndarray = JACOBIAN_STEP, with_points: bool = False):
+                     step: float = JACOBIAN_STEP, with_points: bool = False):
     """(residuals, Jacobian) of the scaled unknowns z = θ/scale, host functions in float64 NumPy.
 
     residuals: z (C, k) → weighted dB spectral residuals of every run (C, R) (R = runs × bins, then the
     prior's k entries √w·(z − prior/scale) if any weight ``prior_weight`` (a number, or one per
     unknown (k,)) is > 0); Jacobian: z (C, k) → (C, R, k), central differences with ``step``
-    (:data:`JACOBIAN_STEP`; a number, or one per unknown (k,)), the 2k·C points in one simulation,
-    non-finite entries 0 — with ``with_points`` the :class:`fitting._lm.Secants` (J and the points' residuals).
+    (:data:`JACOBIAN_STEP`) in every unknown, the 2k·C points in one simulation, non-finite entries 0 —
+    with ``with_points`` the :class:`fitting._lm.Secants` (J and the points' residuals).
     """
     scale = sim.spec.scale
     k = len(scale)
@@ -369,7 +369,7 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
         with context:
             return np.asarray(resid_j(jnp.asarray(z, dtype)), float)
 
-    steps = np.broadcast_to(np.asarray(step, float), (k,))
+    steps = np.full(k, step)
     if with_points:
         return residuals, lambda z: secants(residuals, z, steps)
     return residuals, lambda z: central_differences(residuals, z, steps)
