@@ -82,8 +82,12 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
     (rig-example, docs/close-loop.md).  So after :data:`WIDEN_AFTER_REFUSALS` refused steps in a row,
     the descent goes on with ``wider`` (if given), wider secants, from a fresh one at the point.  When a
     Jacobian comes as :class:`fitting._lm.Secants` (``wider``'s do), its 2k points are points of the
-    cost too, simulated already: if the best of them is lower than the current point, the descent moves
-    there (its J, taken about the old point, counts as updated, so a refused step renews it).  A move
+    cost too, simulated already: if the best of them is lower than the current point, it is simulated
+    again alone, and if that cost is lower too, the descent moves there (its J, taken about the old point,
+    counts as updated, so a refused step renews it).  Alone, because the current point's cost was taken
+    alone and the fine simulator's result depends on the batch in its last digits, which the record's
+    sensitivity makes visible: on rig-example's rail A (full chain, float64, two CPU devices) one point
+    cost 16.970 alone and 16.950 among nine (XLA compiles other code for other batch shapes).  A move
     after the last fresh Jacobian reopens the descent, so the end point is never worse than a point it
     has simulated.  A fresh J is never simulated twice at one point: the one taken there is reused.
 
@@ -127,10 +131,14 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         J_fresh, fresh_at = J, z
         if not isinstance(out, Secants):
             return False
-        point, r_p, cost_p = (a[0] for a in out.best_points())
+        point, _, cost_p = (a[0] for a in out.best_points())
         if not (move and cost_p < cost):
             return False
-        z, r, cost, updates = point, r_p, float(cost_p), 1
+        r_p = residuals(point[None])[0]  # its cost alone, as the current point's was taken (see above)
+        cost_p = float(np.sum(r_p**2)) if np.all(np.isfinite(r_p)) else np.inf
+        if not cost_p < cost:
+            return False
+        z, r, cost, updates = point, r_p, cost_p, 1
         return True
 
     if saved is None:

@@ -247,6 +247,26 @@ def test_broyden_descent_with_secant_points_ends_at_the_lowest_point_it_simulate
         assert plain.cost > 2 * min(seen)
 
 
+@pytest.mark.parametrize("phase", [0.5, 1.0, 2.0])
+def test_broyden_descent_compares_a_secant_point_by_its_own_cost_alone(phase):
+    """The fine simulator rounds differently with the batch, and the record's sensitivity turns that into
+    a cost difference (rig-example, rail A: a point cost 16.970 alone, 16.950 among nine); here the ripple
+    of a point evaluated in a batch has another phase.  Trial points are evaluated alone, secant points
+    together, so a move to a secant point is decided by its cost alone: the descent's cost is always the
+    cost of its point alone, and it ends no higher than where it started."""
+    from fitting._lm import secants
+
+    def res(z):  # (N, 2) → (N, 4): a bowl at (3, −1) with a ripple whose phase depends on the batch
+        shift = 0.0 if len(z) == 1 else phase
+        return np.concatenate([z - np.array([3.0, -1.0]), 0.5 * np.sin(2 * np.pi * z / 0.3 + shift)], axis=1)
+
+    alone = lambda z: float(np.sum(res(z[None]) ** 2))  # noqa: E731
+    z0 = np.zeros(2)
+    out = broyden_descent(res, lambda z: secants(res, z, np.full(2, 0.3)), z0, iterations=60, refresh_every=3)
+    assert out.cost == pytest.approx(alone(out.z), rel=1e-12)
+    assert out.cost <= alone(z0)
+
+
 def test_broyden_descent_widens_its_secants_when_its_steps_are_refused():
     """A Jacobian whose slopes are wrong (here: of the wrong sign, as texture can make narrow secants)
     gives steps that are refused however damped; after WIDEN_AFTER_REFUSALS of them the descent goes on
