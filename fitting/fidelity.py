@@ -116,6 +116,11 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
                           "fresh_at": fresh_at.tolist(), "J_fresh": J_fresh.tolist(), "refused": refused,
                           "wide": wide}
 
+    def evaluate(point: np.ndarray) -> tuple[np.ndarray, float]:
+        """The residuals (R,) of ``point`` simulated alone, and their cost (inf where not finite)."""
+        r_p = residuals(point[None])[0]
+        return r_p, float(np.sum(r_p**2)) if np.all(np.isfinite(r_p)) else np.inf
+
     def fresh(move: bool) -> bool:
         """A fresh J at z; with ``move``, go to the best secant point if it is lower. True if it moved.
 
@@ -134,8 +139,7 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
         point, _, cost_p = (a[0] for a in out.best_points())
         if not (move and cost_p < cost):
             return False
-        r_p = residuals(point[None])[0]  # its cost alone, as the current point's was taken (see above)
-        cost_p = float(np.sum(r_p**2)) if np.all(np.isfinite(r_p)) else np.inf
+        r_p, cost_p = evaluate(point)  # its cost alone, as the current point's was taken (see above)
         if not cost_p < cost:
             return False
         z, r, cost, updates = point, r_p, cost_p, 1
@@ -163,8 +167,7 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
             with jax.enable_x64(True):
                 step = np.asarray(damped_step(jnp.asarray(J[None]), jnp.asarray(r[None]), jnp.asarray([lam]),
                                               jnp.ones(len(z)), rule))[0]
-            r_t = residuals((z + step)[None])[0]
-            cost_t = float(np.sum(r_t**2)) if np.all(np.isfinite(r_t)) else np.inf
+            r_t, cost_t = evaluate(z + step)
             if np.isfinite(cost_t) and step @ step > 0:
                 J = J + np.outer(r_t - r - J @ step, step) / (step @ step)
                 updates += 1
