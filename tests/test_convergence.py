@@ -334,3 +334,24 @@ def test_fine_start_takes_the_lowest_fine_cost_and_resumes_without_simulating(tm
     np.testing.assert_allclose(chosen["costs"], np.sum((cands - target) ** 2, axis=1))
     again = fine_start(res, cands, ResumeState(tmp_path / "s.json", fp))
     assert again == chosen and calls == [3]  # resumed from the saved state
+
+
+def test_lm_host_compares_a_trial_with_its_start_simulated_in_the_same_batch_shape():
+    """The coarse Levenberg–Marquardt scores all starts in one batch, then its descents and their trials
+    in smaller ones; a simulator that rounds differently with the batch gives a start another cost there
+    (here: lower by a constant in the start grid's batch).  Each trial is judged against the current point
+    simulated in the trial's batch shape, so the descent still reaches the bowl's minimum, which it does
+    not if the start grid's cost is the one to beat."""
+    from fitting._lm import lm_host
+
+    target = np.array([3.0, -1.0])
+
+    def res(z):  # (N, 2) → (N, 3): a bowl at ``target``; alone or in pairs a point costs 25 more
+        extra = np.full((len(z), 1), 0.0 if len(z) > 2 else 5.0)
+        return np.concatenate([z - target, extra], axis=1)
+
+    jac = lambda z: np.broadcast_to(np.vstack([np.eye(2), np.zeros((1, 2))]), (len(z), 3, 2))  # noqa: E731
+    starts = np.array([[0.0, 0.0], [10.0, 10.0], [-8.0, 7.0]])
+    out = lm_host(res, jac, starts, iterations=20)
+    np.testing.assert_allclose(out.theta, target, atol=1e-3)
+    assert out.cost == pytest.approx(np.sum(res(out.theta[None]) ** 2), rel=1e-9)
