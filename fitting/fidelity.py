@@ -295,13 +295,18 @@ def joint_std_floor(joint_std: np.ndarray, held_std: np.ndarray, prior_std: np.n
     return np.maximum(joint_std, np.concatenate([held_std, prior_std]))
 
 
-def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray) -> np.ndarray:
+def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray,
+                   target_change: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Std of the searched unknowns (``step`` > 0) of a fit on band statistics, from their misfit.
 
     The sensitivities S of the statistics (B·bands) to the unknowns by central differences of
     ``step`` (one coarse simulation of 2k + 1 candidates), the misfit s² = Σ(stats − target)² /
     (n − k) at θ — a chaotic record's realisation noise and what the model misses, both — and
-    s²(SᵀS)⁻¹, as for the gradient rails; 0 for the held unknowns, (k,).
+    s²(SᵀS)⁻¹, as for the gradient rails; 0 for the held unknowns.
+
+    Returns:
+        (std (k,), shift (k,)): the shift (SᵀS)⁻¹SᵀΔ of the searched unknowns that moving the target
+        by ``target_change`` Δ (B, bands) would cause, to first order (zeros without it).
     """
     def statistics(points):  # (N, k) → (N, B·bands)
         stats = sim.statistics_db(np.asarray(sim.psd(jnp.asarray(points, jnp.float32))))
@@ -311,7 +316,10 @@ def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray)
     r = at[0] - np.asarray(target).reshape(-1)
     active = np.asarray(step) > 0
     cov = gauss_newton_covariance(S[0], float(r @ r), r.size, active)
-    return np.sqrt(np.clip(np.diag(cov), 0, None))
+    shift = np.zeros(len(active))
+    if target_change is not None:
+        shift[active] = np.linalg.pinv(S[0][:, active]) @ np.asarray(target_change).reshape(-1)
+    return np.sqrt(np.clip(np.diag(cov), 0, None)), shift
 
 
 def remaining_step(jacobian: np.ndarray, residuals: np.ndarray) -> np.ndarray:
@@ -607,8 +615,9 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     The fine model runs at the converged step; its band statistics at the coarse optimum give the
     offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model matches the
     measured statistics minus o (an additive, zeroth-order correction of the coarse model).  The
-    std has the last grid's spread, the statistics' misfit (:func:`statistics_std`) and the
-    coarse-vs-fine difference in quadrature.
+    std has the last grid's spread, the statistics' misfit (:func:`statistics_std`), the
+    coarse-vs-fine difference and the shift that the fine model's statistics at half its step would
+    cause in quadrature: a stick–slip step may be the finest tried and still not converged.
     """
     from .friction import RailSimulator, grid_search
 
@@ -627,14 +636,23 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
             state["fine_offset"] = saved
     offset = np.asarray(saved)
     target = coarse_sim.statistics_db(data.psd) - offset
+    finer = RailSimulator(fine_model, data, spec, theta_range, dt_s=fine.dt_s / 2)
+    saved = None if state is None else state.get("fine_half_step")
+    if saved is None:  # how far the fine model's statistics still move on halving its step, at θc
+        with clock.stage(f"the half step's check (dt={finer.dt_s:.3g}s)"):
+            half = finer.statistics_db(finer.spectra(theta_c[None])[0])
+        saved = (half - coarse_sim.statistics_db(coarse_sim.spectra(theta_c[None])[0]) - offset).tolist()
+        if state is not None:
+            state["fine_half_step"] = saved
+    halving = np.asarray(saved)  # S_fine(θc; dt/2) − S_fine(θc; dt), (B, bands)
     with clock.stage("the corrected grid"):
         theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds,
                                          progress=progress, state=state, key="fine_grid", target=target, label=label)
     with clock.stage(f"the fine spectra of the rail's {len(data.runs)} runs"):
         psd = fine.spectra(theta[None])[0]
     with clock.stage("the statistics' sensitivities"):
-        stat_std = statistics_std(coarse_sim, theta, target, span)
-    std = np.sqrt(grid_std**2 + stat_std**2 + (theta - theta_c) ** 2)
+        stat_std, half_shift = statistics_std(coarse_sim, theta, target, span, target_change=-halving)
+    std = np.sqrt(grid_std**2 + stat_std**2 + (theta - theta_c) ** 2 + half_shift**2)
     table = None
     if compare:
         reporting = _label(fine_model, fine.dt_s)
@@ -653,6 +671,8 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
             "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
             "std_parts": {"grid_spread": dict(zip(names, map(float, grid_std))),
                           "statistics_misfit": dict(zip(names, map(float, stat_std))),
-                          "coarse_vs_fine": dict(zip(names, map(float, np.abs(theta - theta_c))))},
+                          "coarse_vs_fine": dict(zip(names, map(float, np.abs(theta - theta_c)))),
+                          "finer_step_shift": dict(zip(names, map(float, half_shift)))},
+            "half_step_change_dB": halving.tolist(),
             "statistics_offset_dB": offset.tolist(), "coarse_std": dict(zip(names, map(float, coarse_std)))}
     return FineResult(theta, std, psd, info, table)

@@ -179,10 +179,58 @@ def test_statistics_std_of_a_linear_statistics_model_is_the_least_squares_one():
 
     theta = np.array([0.2, -0.1, 1e-4])
     target = (theta[:2] @ S.T + noise).reshape(4, 3)
-    std = statistics_std(Linear(), theta, target, np.array([0.01, 0.05, 0.0]))
+    change = rng.normal(size=12)  # a finer step's statistics moved by this
+    std, shift = statistics_std(Linear(), theta, target, np.array([0.01, 0.05, 0.0]),
+                                target_change=change.reshape(4, 3))
     cov = noise @ noise / (12 - 2) * np.linalg.inv(S.T @ S)
     np.testing.assert_allclose(std[:2], np.sqrt(np.diag(cov)), rtol=1e-4)
     assert std[2] == 0.0
+    # the least-squares fit to the moved target moves by the shift (exact for linear statistics)
+    np.testing.assert_allclose(shift[:2], np.linalg.lstsq(S, change, rcond=None)[0], rtol=1e-4)
+    assert shift[2] == 0.0
+
+
+def test_a_stick_slip_fits_std_holds_the_shift_its_fine_models_half_step_would_cause(monkeypatch):
+    """The stick–slip fine stage (a coarse grid corrected by the fine model's offset) adds the shift that
+    the fine statistics' change on halving the step would cause.  With statistics linear in (μ0, G) and a
+    fine model whose offset grows with the step (o + c·dt), the halving changes them by −c·dt/2, and a
+    least-squares refit of the linear model to the target moved by that is the reference."""
+    import types
+
+    import fitting.friction
+    from fitting import fidelity
+
+    rng = np.random.default_rng(11)
+    S, o, c = rng.normal(size=(12, 2)), rng.normal(size=12), rng.normal(size=12)
+    coarse_m, fine_m = types.SimpleNamespace(segment_links=4), types.SimpleNamespace(segment_links=1)
+
+    class Linear:  # B = 4 runs × 3 bands; the fine model's statistics are the coarse ones + o + c·dt
+        def __init__(self, model, data, spec, theta_range, dt_s=1.0, float64=False):
+            self.model, self.data, self.spec, self.dt_s = model, data, spec, dt_s
+            self.bias = o + c * dt_s if model is fine_m else 0.0
+
+        def psd(self, theta):
+            return np.asarray(theta, float)[:, :2] @ S.T + self.bias
+
+        spectra = psd
+
+        def statistics_db(self, psd):
+            return np.asarray(psd).reshape(*np.shape(psd)[:-1], 4, 3)
+
+    dt = 0.5
+    truth = np.array([0.26, -0.2, 1e-4])
+    data = types.SimpleNamespace(rail="B", runs=(), psd=truth[:2] @ S.T + o + c * dt)  # the fine model at dt
+    monkeypatch.setattr(fitting.friction, "RailSimulator", Linear)
+    monkeypatch.setattr(fidelity, "converged_step", lambda *a, **k: {"dt_s": dt})
+    coarse = Linear(coarse_m, data, types.SimpleNamespace(names=fitting.friction.FRICTION_NAMES), None)
+    span = np.array([0.02, 0.06, 0.0])
+    out = fidelity.fine_stick_slip_fit(coarse, fine_m, data, truth + [0.004, -0.01, 0.0], np.zeros(3), None,
+                                       span=span, points=5, rounds=2, compare=False, state=None, progress=False)
+    shift = np.array([out.info["std_parts"]["finer_step_shift"][n] for n in fitting.friction.FRICTION_NAMES])
+    reference = np.linalg.lstsq(S, c * dt / 2, rcond=None)[0]  # −(the halving's change −c·dt/2)
+    np.testing.assert_allclose(shift[:2], reference, rtol=1e-3)
+    assert shift[2] == 0.0 and np.all(out.std[:2] >= np.abs(reference) * (1 - 1e-3))
+    np.testing.assert_allclose(np.asarray(out.info["half_step_change_dB"]).reshape(-1), -c * dt / 2, atol=1e-9)
 
 
 def test_broyden_descent_with_fresh_jacobians_reaches_a_nonlinear_optimum_and_stops_on_negligible_steps():
