@@ -216,7 +216,8 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
         r, jac = residuals(theta), jacobian(theta)
         # The cost to beat is the one simulated in the trial's batch shape, not the start grid's: a point's
         # cost depends on the batch it was simulated in (docs/close-loop.md), so like is compared with like.
-        cost = np.where(np.isfinite(np.sum(r**2, axis=1)), np.sum(r**2, axis=1), np.inf)
+        here = np.sum(r**2, axis=1)
+        cost = np.where(np.isfinite(here), here, np.inf)
         with jax.enable_x64(True):  # the step in float64, whatever precision the residuals have
             steps = np.asarray(damped_step(jnp.asarray(jac), jnp.asarray(r), jnp.asarray(lam),
                                            jnp.ones(theta.shape[1]), rule))
