@@ -77,8 +77,13 @@ SPECTRAL = Damping(initial=1e-2, accept=1.0 / 3.0, floor=1e-9, relative_floor=Fa
 
 
 def sum_of_squares(r):
-    """Σ r² over the last axis, ∞ where any residual is not finite; shape (...,)."""
-    return jnp.where(jnp.all(jnp.isfinite(r), axis=-1), jnp.sum(r * r, axis=-1), jnp.inf)
+    """Σ r² over the last axis, ∞ where any residual is not finite; shape (...,).
+
+    Traced or JAX arrays stay in JAX; NumPy arrays (the host descents') stay in NumPy, so a float64
+    cost is not rounded to float32 outside ``jax.enable_x64``.
+    """
+    xp = jnp if isinstance(r, jax.Array) else np
+    return xp.where(xp.all(xp.isfinite(r), axis=-1), xp.sum(r * r, axis=-1), xp.inf)
 
 
 def damped_step(jac, r, lam, active, rule: Damping = TENSILE):
@@ -216,8 +221,7 @@ def lm_host(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[n
         r, jac = residuals(theta), jacobian(theta)
         # The cost to beat is the one simulated in the trial's batch shape, not the start grid's: a point's
         # cost depends on the batch it was simulated in (docs/close-loop.md), so like is compared with like.
-        here = np.sum(r**2, axis=1)
-        cost = np.where(np.isfinite(here), here, np.inf)
+        cost = sum_of_squares(r)
         with jax.enable_x64(True):  # the step in float64, whatever precision the residuals have
             steps = np.asarray(damped_step(jnp.asarray(jac), jnp.asarray(r), jnp.asarray(lam),
                                            jnp.ones(theta.shape[1]), rule))
@@ -255,8 +259,7 @@ class Secants:
     def best_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Of every centre's perturbed points the one with the lowest sum of squares: (θ (C, k), its
         residuals (C, R), that sum (C,), ∞ where not finite)."""
-        costs = np.sum(self.residuals**2, axis=-1)
-        costs = np.where(np.isfinite(costs), costs, np.inf)
+        costs = sum_of_squares(self.residuals)
         best = np.argmin(costs, axis=1)
         rows = np.arange(len(best))
         return self.points[rows, best], self.residuals[rows, best], costs[rows, best]

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from jaxchain.resume import ResumeState
 from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
 
-from ._lm import SPECTRAL, Secants, central_differences, damped_step, gauss_newton_covariance
+from ._lm import SPECTRAL, Secants, central_differences, damped_step, gauss_newton_covariance, sum_of_squares
 from .spectra import level_db
 from .stages import StageClock
 
@@ -119,7 +119,7 @@ def broyden_descent(residuals, jacobian, z0: np.ndarray, *, iterations: int, sta
     def evaluate(point: np.ndarray) -> tuple[np.ndarray, float]:
         """The residuals (R,) of ``point`` simulated alone, and their cost (inf where not finite)."""
         r_p = residuals(point[None])[0]
-        return r_p, float(np.sum(r_p**2)) if np.all(np.isfinite(r_p)) else np.inf
+        return r_p, float(sum_of_squares(r_p))
 
     def fresh(move: bool) -> bool:
         """A fresh J at z; with ``move``, go to the best secant point if it is lower. True if it moved.
@@ -460,8 +460,7 @@ def fine_start(residuals, candidates_z: np.ndarray, state: ResumeState | None, k
     """
     saved = None if state is None else state.get(key)
     if saved is None:
-        costs = np.sum(residuals(np.asarray(candidates_z, float)) ** 2, axis=1)
-        costs = np.where(np.isfinite(costs), costs, np.inf)
+        costs = sum_of_squares(residuals(np.asarray(candidates_z, float)))
         saved = {"candidates": np.asarray(candidates_z, float).tolist(), "costs": costs.tolist(),
                  "best": int(np.argmin(costs))}
         if state is not None:
