@@ -14,7 +14,7 @@ up for the reduction.  So :func:`fitting.friction.fit_friction` with a fine mode
 
 On a stick–slip rail (a chaotic record, no gradient) the fine stage corrects the coarse grid's
 statistics by the fine model's offset at the coarse optimum and searches again
-(:func:`refine_stick_slip`): two fine simulations of the rail instead of a fine grid.
+(:func:`fine_stick_slip_fit`): two fine simulations of the rail instead of a fine grid.
 """
 
 from __future__ import annotations
@@ -403,16 +403,35 @@ def converged_step(fine_model, data, spec, theta, theta_range, state: ResumeStat
     from jaxchain.simulate import choose_time_step
 
     saved = None if state is None else state.get(key)
-    if saved is None:
+    if saved is None or "last_halving_dB" not in saved:  # (a state of before 2026-12-24 lacks the latter)
         as_params = lambda t: jax.tree_util.tree_map(  # noqa: E731
             np.asarray, spec.params(data.runs, jnp.asarray(np.atleast_2d(t), jnp.float32)))
         start = choose_time_step(fine_model, as_params(theta_range))[0]
-        saved = converged_time_step(fine_model, as_params(theta), duration_s=CONVERGENCE_RUN_S,
-                                    run_in_s=CONVERGENCE_RUN_IN_S, max_halvings=max_halvings, effects=spec.effects,
-                                    start_dt_s=start, float64=float64).to_json()
+        conv = converged_time_step(fine_model, as_params(theta), duration_s=CONVERGENCE_RUN_S,
+                                   run_in_s=CONVERGENCE_RUN_IN_S, max_halvings=max_halvings, effects=spec.effects,
+                                   start_dt_s=start, float64=float64)
+        saved = conv.to_json() | {"last_halving_dB": band_level_change_db(conv.statistics, data.noise).tolist()}
         if state is not None:
             state[key] = saved
     return saved
+
+
+def band_level_change_db(statistics: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """How the band levels of the fit's statistics moved on the step check's last halving, dB, (B, bands).
+
+    Args:
+        statistics: :attr:`jaxchain.convergence.StepConvergence.statistics`, (R, B, 1 + bands): per
+            step the RMS and the band RMS of :data:`jaxchain.convergence.STAT_BANDS`, m/s².
+        noise: the sensor floor per run, (m/s²)²/Hz, (B,).
+
+    A band's mean PSD is its RMS² over its width; with the floor added, as
+    :meth:`fitting.friction.RailSimulator.statistics_db` has it, the level is 10·log10(RMS²/width + floor).
+    """
+    from jaxchain.convergence import STAT_BANDS
+
+    width = np.array([hi - lo for lo, hi in STAT_BANDS])
+    level = 10 * np.log10(np.asarray(statistics, float)[-2:, :, 1:] ** 2 / width + np.asarray(noise)[:, None])
+    return level[1] - level[0]
 
 
 def _label(model, dt_s: float) -> str:
@@ -441,8 +460,15 @@ descent stopped short (H +16 %, rail A, the full chain), the secants over ±0.1 
 3 580–5 756, dominated by the cost's texture, and every step was refused; over ±0.3 they gave 32–335,
 and the point at H − 0.3 was lower (17.75 against 18.90), on the way to the truth (docs/close-loop.md)."""
 
-FINE_REFRESH = 3
-"""Broyden updates between fresh fine Jacobians (and a fresh one after a refused step on an updated one)."""
+FINE_REFRESH = 12
+"""Broyden updates after which a fresh fine Jacobian is taken; one is also taken after a refused step on an
+updated one and at the end.  As many as ``--fine-iterations``' default, so within it the fresh ones are
+those a refused step or the end asks for: a fresh one costs 2k fine simulations, a Broyden update none.
+On rig-baseline rail A (docs/friction.md, "Fewer fresh Jacobians") refreshing after every 3 updates
+took 4 + 3 Jacobians in the held and joint descents, on demand 2 + 2, for the same answer within its
+std (μ0 0.1803 → 0.1786, G 0.2475 → 0.2534 s/m, H 2.08 → 2.10·10⁻⁴ m/N; σ 0.0026, 0.010, 0.18·10⁻⁴) and
+a joint cost 0.4 % higher (23.16 against 23.06; the truth's own 23.19): three fresh Jacobians fewer, two of 6
+simulations of the rail's runs and one of 12."""
 
 FINE_COST_RTOL = 1e-3
 """The fine descent stops when an accepted step lowers the cost by less than this (relative)."""
@@ -615,8 +641,12 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model matches the
     measured statistics minus o (an additive, zeroth-order correction of the coarse model).  The
     std has the last grid's spread, the statistics' misfit (:func:`statistics_std`), the
-    coarse-vs-fine difference and the shift that the fine model's statistics at half its step would
-    cause in quadrature: a stick–slip step may be the finest tried and still not converged.
+    coarse-vs-fine difference and, in quadrature, the shift that the fine statistics' change on the
+    step check's last halving (``info["step"]["last_halving_dB"]``, :func:`band_level_change_db`) would
+    cause: a stick–slip step may be the finest tried and still not converged.  Where it is, that
+    halving is the one *to* the step, taken for the next one's (it bounds the next where the step's
+    error shrinks on halving).  It costs no simulation: a fine one of the rail at half the step did
+    before, for a shift of the same size on rig-baseline rail B (docs/friction.md).
     """
     from .friction import RailSimulator, grid_search
 
@@ -635,15 +665,7 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
             state["fine_offset"] = saved
     offset = np.asarray(saved)
     target = coarse_sim.statistics_db(data.psd) - offset
-    finer = RailSimulator(fine_model, data, spec, theta_range, dt_s=fine.dt_s / 2)
-    saved = None if state is None else state.get("fine_half_step")
-    if saved is None:  # how far the fine model's statistics still move on halving its step, at θc
-        with clock.stage(f"the half step's check (dt={finer.dt_s:.3g}s)"):
-            half = finer.statistics_db(finer.spectra(theta_c[None])[0])
-        saved = (half - coarse_sim.statistics_db(coarse_sim.spectra(theta_c[None])[0]) - offset).tolist()
-        if state is not None:
-            state["fine_half_step"] = saved
-    halving = np.asarray(saved)  # S_fine(θc; dt/2) − S_fine(θc; dt), (B, bands)
+    halving = np.asarray(conv["last_halving_dB"])  # the step check's last halving, for the next one's (B, bands)
     with clock.stage("the corrected grid"):
         theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds,
                                          progress=progress, state=state, key="fine_grid", target=target, label=label)
@@ -672,6 +694,5 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
                           "statistics_misfit": dict(zip(names, map(float, stat_std))),
                           "coarse_vs_fine": dict(zip(names, map(float, np.abs(theta - theta_c)))),
                           "finer_step_shift": dict(zip(names, map(float, half_shift)))},
-            "half_step_change_dB": halving.tolist(),
             "statistics_offset_dB": offset.tolist(), "coarse_std": dict(zip(names, map(float, coarse_std)))}
     return FineResult(theta, std, psd, info, table)

@@ -190,24 +190,23 @@ def test_statistics_std_of_a_linear_statistics_model_is_the_least_squares_one():
     assert shift[2] == 0.0
 
 
-def test_a_stick_slip_fits_std_holds_the_shift_its_fine_models_half_step_would_cause(monkeypatch):
+def test_a_stick_slip_fits_std_holds_the_shift_its_fine_models_last_step_halving_would_cause(monkeypatch):
     """The stick–slip fine stage (a coarse grid corrected by the fine model's offset) adds the shift that
-    the fine statistics' change on halving the step would cause.  With statistics linear in (μ0, G) and a
-    fine model whose offset grows with the step (o + c·dt), the halving changes them by −c·dt/2, and a
-    least-squares refit of the linear model to the target moved by that is the reference."""
+    the fine statistics' change on the step check's last halving would cause.  With statistics linear in
+    (μ0, G), a least-squares refit of the linear model to the target moved by that change is the reference."""
     import types
 
     import fitting.friction
     from fitting import fidelity
 
     rng = np.random.default_rng(11)
-    S, o, c = rng.normal(size=(12, 2)), rng.normal(size=12), rng.normal(size=12)
+    S, o, change = rng.normal(size=(12, 2)), rng.normal(size=12), rng.normal(size=12)
     coarse_m, fine_m = types.SimpleNamespace(segment_links=4), types.SimpleNamespace(segment_links=1)
 
-    class Linear:  # B = 4 runs × 3 bands; the fine model's statistics are the coarse ones + o + c·dt
+    class Linear:  # B = 4 runs × 3 bands; the fine model's statistics are the coarse ones + o
         def __init__(self, model, data, spec, theta_range, dt_s=1.0, float64=False):
             self.model, self.data, self.spec, self.dt_s = model, data, spec, dt_s
-            self.bias = o + c * dt_s if model is fine_m else 0.0
+            self.bias = o if model is fine_m else 0.0
 
         def psd(self, theta):
             return np.asarray(theta, float)[:, :2] @ S.T + self.bias
@@ -217,20 +216,36 @@ def test_a_stick_slip_fits_std_holds_the_shift_its_fine_models_half_step_would_c
         def statistics_db(self, psd):
             return np.asarray(psd).reshape(*np.shape(psd)[:-1], 4, 3)
 
-    dt = 0.5
     truth = np.array([0.26, -0.2, 1e-4])
-    data = types.SimpleNamespace(rail="B", runs=(), psd=truth[:2] @ S.T + o + c * dt)  # the fine model at dt
+    data = types.SimpleNamespace(rail="B", runs=(), psd=truth[:2] @ S.T + o)  # the fine model at its step
     monkeypatch.setattr(fitting.friction, "RailSimulator", Linear)
-    monkeypatch.setattr(fidelity, "converged_step", lambda *a, **k: {"dt_s": dt})
+    monkeypatch.setattr(fidelity, "converged_step",
+                        lambda *a, **k: {"dt_s": 0.5, "last_halving_dB": change.reshape(4, 3).tolist()})
     coarse = Linear(coarse_m, data, types.SimpleNamespace(names=fitting.friction.FRICTION_NAMES), None)
     span = np.array([0.02, 0.06, 0.0])
     out = fidelity.fine_stick_slip_fit(coarse, fine_m, data, truth + [0.004, -0.01, 0.0], np.zeros(3), None,
                                        span=span, points=5, rounds=2, compare=False, state=None, progress=False)
     shift = np.array([out.info["std_parts"]["finer_step_shift"][n] for n in fitting.friction.FRICTION_NAMES])
-    reference = np.linalg.lstsq(S, c * dt / 2, rcond=None)[0]  # −(the halving's change −c·dt/2)
+    reference = np.linalg.lstsq(S, -change, rcond=None)[0]  # the fine statistics up by Δ: the target down by Δ
     np.testing.assert_allclose(shift[:2], reference, rtol=1e-3)
     assert shift[2] == 0.0 and np.all(out.std[:2] >= np.abs(reference) * (1 - 1e-3))
-    np.testing.assert_allclose(np.asarray(out.info["half_step_change_dB"]).reshape(-1), -c * dt / 2, atol=1e-9)
+
+
+def test_band_level_change_of_a_step_halving_is_the_ratio_of_band_powers_with_the_sensor_floor():
+    """A band RMS that doubles on halving, over a floor equal to its coarse mean PSD: the levels go
+    from 10·log10(2a²/w) to 10·log10(5a²/w), a change of 10·log10(5/2) dB; the RMS column is ignored."""
+    from fitting.fidelity import band_level_change_db
+    from jaxchain.convergence import STAT_BANDS
+
+    width = np.array([hi - lo for lo, hi in STAT_BANDS])
+    a = np.array([[0.1, 0.2, 0.3, 0.05, 0.02], [0.4, 0.1, 0.7, 0.3, 0.01]])  # (B = 2, bands), m/s²
+    coarse = np.concatenate([np.ones((2, 1)), a], axis=1)  # (B, 1 + bands)
+    finer = np.concatenate([np.full((2, 1), 9.0), 2 * a], axis=1)
+    noise = (a**2 / width)[:, 2]  # one floor per run: band 2's coarse mean PSD
+    out = band_level_change_db(np.stack([np.zeros_like(coarse), coarse, finer]), noise)
+    floor = noise[:, None] * width / a**2  # the floor in units of each band's coarse mean PSD
+    np.testing.assert_allclose(out, 10 * np.log10((4 + floor) / (1 + floor)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[:, 2], 10 * np.log10(5 / 2), rtol=1e-12)
 
 
 def test_broyden_descent_with_fresh_jacobians_reaches_a_nonlinear_optimum_and_stops_on_negligible_steps():
