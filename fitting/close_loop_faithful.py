@@ -199,9 +199,8 @@ def _fit_rail(coarse, fine, d: RailRuns, spec, theta_c, theta_range, steady: boo
                                 state=state, progress=progress, material_std=material_std,
                                 joint_material=joint_material)
         return res, [r.run_id for r in fit_data.runs]
-    span = np.array([0.3 * abs(theta_c[0]), 2.0 * abs(theta_c[1]), 0.0]) / 3
     res = fine_stick_slip_fit(RailSimulator(coarse, d, spec, theta_range), fine, d, theta_c, np.zeros(3), theta_range,
-                              span=span, points=5, rounds=2, compare=False, state=state, progress=progress)
+                              points=5, rounds=2, compare=False, state=state, progress=progress)
     return res, [r.run_id for r in d.runs]
 
 

@@ -460,15 +460,12 @@ descent stopped short (H +16 %, rail A, the full chain), the secants over ±0.1 
 3 580–5 756, dominated by the cost's texture, and every step was refused; over ±0.3 they gave 32–335,
 and the point at H − 0.3 was lower (17.75 against 18.90), on the way to the truth (docs/close-loop.md)."""
 
-FINE_REFRESH = 12
-"""Broyden updates after which a fresh fine Jacobian is taken; one is also taken after a refused step on an
-updated one and at the end.  As many as ``--fine-iterations``' default, so within it the fresh ones are
-those a refused step or the end asks for: a fresh one costs 2k fine simulations, a Broyden update none.
-On rig-baseline rail A (docs/friction.md, "Fewer fresh Jacobians") refreshing after every 3 updates
-took 4 + 3 Jacobians in the held and joint descents, on demand 2 + 2, for the same answer within its
-std (μ0 0.1803 → 0.1786, G 0.2475 → 0.2534 s/m, H 2.08 → 2.10·10⁻⁴ m/N; σ 0.0026, 0.010, 0.18·10⁻⁴) and
-a joint cost 0.4 % higher (23.16 against 23.06; the truth's own 23.19): three fresh Jacobians fewer, two of 6
-simulations of the rail's runs and one of 12."""
+FINE_REFRESH = 3
+"""Broyden updates between fresh fine Jacobians (and a fresh one after a refused step on an updated one).
+Fresh ones only on demand (after a refused step and at the end) were tried (docs/friction.md, "Fewer fresh
+Jacobians"): on rig-baseline rail A they took 2 + 2 Jacobians instead of 4 + 3 for the same answer within
+its std, but on the virtual rig of ``tests/test_friction_ladder.py`` the joint material descent that
+follows moved p1–p4 away from the data's material (Σ((m − m_data)/σ)² from 9.0 to 21–30)."""
 
 FINE_COST_RTOL = 1e-3
 """The fine descent stops when an accepted step lowers the cost by less than this (relative)."""
@@ -632,13 +629,22 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     return FineResult(theta, std_z[:k] * scale, psd, info, table, material)
 
 
+CORRECTED_SPAN = 1 / 3
+"""The stick–slip corrected grid's span, as a fraction of the coarse grid's about the coarse optimum
+(:func:`fitting.friction.stick_slip_span`).  At a ninth, `fit-friction`'s rail B on rig-baseline could
+move μ0 by at most ±0.0043 from the coarse optimum 0.2718, and stayed at +4.8 % of the truth 0.26; the
+corrected cost averaged over 3 coarse realisations was lowest 0.012 below it (docs/friction.md).  The
+close loop's corrected grid had a third, and its rail B came out at +1.0 %."""
+
+
 def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coarse_std: np.ndarray,
-                        theta_range: np.ndarray, *, span: np.ndarray, points: int, rounds: int, compare: bool,
+                        theta_range: np.ndarray, *, points: int, rounds: int, compare: bool,
                         state: ResumeState | None, progress: bool) -> FineResult:
     """Stick–slip rail: a grid on the coarse model corrected by the fine model's offset at ``theta_c``.
 
     The fine model runs at the converged step; its band statistics at the coarse optimum give the
-    offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model matches the
+    offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model, over
+    :data:`CORRECTED_SPAN` of the coarse grid's span about θc, matches the
     measured statistics minus o (an additive, zeroth-order correction of the coarse model).  The
     std has the last grid's spread, the statistics' misfit (:func:`statistics_std`), the
     coarse-vs-fine difference and, in quadrature, the shift that the fine statistics' change on the
@@ -648,9 +654,10 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     error shrinks on halving).  It costs no simulation: a fine one of the rail at half the step did
     before, for a shift of the same size on rig-baseline rail B (docs/friction.md).
     """
-    from .friction import RailSimulator, grid_search
+    from .friction import RailSimulator, grid_search, stick_slip_span
 
     spec = coarse_sim.spec
+    span = stick_slip_span(theta_c) * CORRECTED_SPAN
     clock = StageClock(f"grid rail {data.rail} · fine K={fine_model.segment_links}", progress)
     with clock.stage("step convergence"):
         conv = converged_step(fine_model, data, spec, theta_c, theta_range, state, "fine_step", max_halvings=2)

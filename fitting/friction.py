@@ -375,6 +375,11 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
     return residuals, lambda z: central_differences(residuals, z, steps)
 
 
+def stick_slip_span(theta: np.ndarray) -> np.ndarray:
+    """The span (μ0, G, H) of a stick–slip rail's grid about θ (k,): 0.3·|μ0| and 2·|G|; H is held."""
+    return np.array([0.3 * abs(theta[0]), 2.0 * abs(theta[1]), 0.0])
+
+
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
                 progress: bool, label: str | None = None, state: ResumeState | None = None,
                 key: str = "grid", target: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -525,14 +530,13 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
         if start[1] < 0:
             fit_data = data
             sim = RailSimulator(model, data, spec, theta_range)
-            span = np.array([0.3 * start[0], 2.0 * abs(start[1]), 0.0])
-            theta, std, _ = grid_search(sim, start, span=span, points=grid_points, rounds=grid_rounds,
-                                        progress=progress, state=state, label=f"grid fit rail {rail}{coarse}")
+            theta, std, _ = grid_search(sim, start, span=stick_slip_span(start), points=grid_points,
+                                        rounds=grid_rounds, progress=progress, state=state,
+                                        label=f"grid fit rail {rail}{coarse}")
             method = "grid search on band statistics (stick–slip)"
             if fine_model is not None:
-                fine = fine_stick_slip_fit(sim, fine_model, data, theta, std, theta_range, span=span / 9,
-                                           points=grid_points, rounds=2, compare=compare, state=state,
-                                           progress=progress)
+                fine = fine_stick_slip_fit(sim, fine_model, data, theta, std, theta_range, points=grid_points,
+                                           rounds=2, compare=compare, state=state, progress=progress)
                 method += f", coarse grid corrected to the fine model {fine.info['reporting_model']}"
         else:
             fit_data = data.gradient_fit_runs(fit_speed_from_m_s)

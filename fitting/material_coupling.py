@@ -27,7 +27,7 @@ more than this fraction of that unknown's own std (from the spectra alone)."""
 
 JOINT_ITERATIONS = 10
 """Iterations of the joint descent: Broyden updates, from the friction's and the conditioning's secants
-at first, and fresh central differences as :data:`fitting.fidelity.FINE_REFRESH` says after."""
+at first and fresh central differences every :data:`fitting.fidelity.FINE_REFRESH` updates after."""
 
 
 def material_shift_covariance(jacobian: np.ndarray, residuals: np.ndarray,
@@ -144,8 +144,7 @@ def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[st
     misfit per effective degree of freedom: in the spectra's units, the hysteresis fit's estimate and
     std as a Gaussian prior.  The first Jacobian is the friction descent's with the conditioning's
     secants beside it; Broyden updates (:func:`fitting.fidelity.broyden_descent`) and fresh central
-    differences of all the joint unknowns (after a refused step and at the end; :data:`fitting.fidelity.FINE_REFRESH`)
-    follow
+    differences of all the joint unknowns every :data:`fitting.fidelity.FINE_REFRESH` updates follow
     (on a virtual rig the secants alone, 4 iterations, stopped at twice the data's own cost).
 
     Args:

@@ -222,9 +222,8 @@ def test_a_stick_slip_fits_std_holds_the_shift_its_fine_models_last_step_halving
     monkeypatch.setattr(fidelity, "converged_step",
                         lambda *a, **k: {"dt_s": 0.5, "last_halving_dB": change.reshape(4, 3).tolist()})
     coarse = Linear(coarse_m, data, types.SimpleNamespace(names=fitting.friction.FRICTION_NAMES), None)
-    span = np.array([0.02, 0.06, 0.0])
     out = fidelity.fine_stick_slip_fit(coarse, fine_m, data, truth + [0.004, -0.01, 0.0], np.zeros(3), None,
-                                       span=span, points=5, rounds=2, compare=False, state=None, progress=False)
+                                       points=5, rounds=2, compare=False, state=None, progress=False)
     shift = np.array([out.info["std_parts"]["finer_step_shift"][n] for n in fitting.friction.FRICTION_NAMES])
     reference = np.linalg.lstsq(S, -change, rcond=None)[0]  # the fine statistics up by Δ: the target down by Δ
     np.testing.assert_allclose(shift[:2], reference, rtol=1e-3)
