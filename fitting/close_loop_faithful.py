@@ -10,7 +10,8 @@ refitted on the faithful model (``faithful_segment_links``, the full chain by de
 * first, on the rail named next, the held fields that place the effects' lines (a drive ripple's order, a
   nuisance's frequency, a pitch pattern's phase) are tuned until the faithful model puts each line where
   the records have it (:mod:`fitting.line_tuning`): read off the residual spectra (or, the phase, held at
-  0) they are not precise enough, and the friction fitted with them takes up the difference;
+  0) they are not precise enough, and the friction fitted with them takes up the difference. A tuned
+  phase's std (the runs' scatter) joins ``material_std``: each rail's std holds what it passes on;
 * the steady rail with most fitted runs: its μ0, G, H **jointly with the accepted run effects' fitted
   parameters** (the amplitudes they trade off against), one central-difference Jacobian then Broyden
   updates (:func:`fitting.fidelity.fine_gradient_fit`), and, with ``joint_material``, the p1–p5 its
@@ -137,6 +138,9 @@ def faithful_refit(coarse: ChainModel, fine: ChainModel, data: dict[str, RailRun
             state["lines"] = tune_lines(fine, data[lead].gradient_fit_runs(fit_speed_from_m_s), model, log=log)[1]
         tuned = state["lines"]
         model = _with_fields(model, {t["field"]: t["tuned"] for t in tuned})
+        phase_std = {t["field"]: t["std_rad"] for t in tuned if t.get("std_rad")}
+        if phase_std:  # a tuned phase is held in the fits: its uncertainty conditions them, as the material's
+            material_std = dict(material_std or {}) | phase_std
     for rail in order:
         names = FRICTION_NAMES + (effect_names if rail == lead else ())
         theta_c = np.array(list(model.friction[rail]) + [getattr(model.effect_params, n) for n in names[3:]], float)

@@ -110,6 +110,21 @@ def line_shifts(data: RailRuns, simulated: np.ndarray, expected_hz: np.ndarray, 
     return np.array(shifts)
 
 
+def weighted_phase_mean(steps_rad: np.ndarray, weights: np.ndarray) -> tuple[float, float | None]:
+    """The weighted circular mean of per-run phase steps (B,) and its standard deviation (rad).
+
+    The mean is the angle of Σ w_b e^{iφ_b}. Its std is that of a weighted mean of the runs'
+    deviations δ_b from it (wrapped to (−π, π]), taken as independent with one variance estimated from
+    their scatter: σ² = Σ w_b² δ_b² / (Σ w_b)² · B/(B − 1). None for a single run (no scatter to tell).
+    """
+    steps, w = np.asarray(steps_rad, float), np.asarray(weights, float)
+    mean = float(np.angle(np.sum(w * np.exp(1j * steps))))
+    if steps.size < 2:
+        return mean, None
+    delta = np.angle(np.exp(1j * (steps - mean)))
+    return mean, float(np.sqrt(np.sum(w**2 * delta**2) / np.sum(w) ** 2 * steps.size / (steps.size - 1)))
+
+
 def tune_phase(model, data: RailRuns, current: RunModel, effect: str, field: str) -> tuple[float, dict]:
     """The phase ``field`` of ``effect``'s line source that turns each run's simulated line onto the recorded one.
 
@@ -118,10 +133,13 @@ def tune_phase(model, data: RailRuns, current: RunModel, effect: str, field: str
     complex amplitudes X0, X1 of the two and Xr of the record after run-in: the line turns by
     arg(X1/X0) for the probe step (its sense), and the record lies arg(Xr/X0) from φ0's line. Runs whose
     line turns by less than :data:`TURNING` (another source dominates it) are left out; the others'
-    phase steps are averaged as unit phasors weighted by |X0|.
+    phase steps are averaged as unit phasors weighted by |X0| (:func:`weighted_phase_mean`).
 
     Returns:
-        (the tuned phase in (−π, π], a JSON-able record of it: the start, the runs used and their steps).
+        (the tuned phase in (−π, π], a JSON-able record of it: the start, the runs used and their steps,
+        and ``std_rad``, the std of the tuned phase from the runs' scatter, None from one run). The fit
+        that holds the phase takes what that std passes on into its own
+        (:func:`fitting.material_coupling.material_conditioning`).
     """
     fs = model.rig.sample_rate_hz
     start_phase = float(getattr(current.effect_params, field))
@@ -144,11 +162,12 @@ def tune_phase(model, data: RailRuns, current: RunModel, effect: str, field: str
         used.append(run.run_id)
     if not steps:
         return start_phase, {"effect": effect, "field": field, "start": start_phase, "tuned": start_phase,
-                             "runs": [], "note": "no run's line turns with the phase: held"}
-    step = float(np.angle(np.sum(np.array(weights) * np.exp(1j * np.array(steps)))))
+                             "std_rad": None, "runs": [], "note": "no run's line turns with the phase: held"}
+    step, std = weighted_phase_mean(np.array(steps), np.array(weights))
     tuned = float(np.angle(np.exp(1j * (start_phase + step))))
-    return tuned, {"effect": effect, "field": field, "start": start_phase, "tuned": tuned, "runs": used,
-                   "run_steps_rad": dict(zip(used, map(float, steps)))}
+    return tuned, {"effect": effect, "field": field, "start": start_phase, "tuned": tuned, "std_rad": std,
+                   "runs": used, "run_steps_rad": dict(zip(used, map(float, steps))),
+                   "run_weights": dict(zip(used, map(float, weights)))}
 
 
 def tune_lines(model, data: RailRuns, current: RunModel, *, rounds: int = 2, log=print) -> tuple[RunModel, list[dict]]:
@@ -195,6 +214,8 @@ def tune_lines(model, data: RailRuns, current: RunModel, *, rounds: int = 2, log
         current = dataclasses.replace(current, effect_params=dataclasses.replace(current.effect_params,
                                                                                  **{field: phase}))
         log(f"phase 5: {effect}'s {field} tuned to the records' line on K={model.segment_links}: "
-            f"{record['start']:.3f} → {phase:.3f} rad ({len(record['runs'])} of {len(data.runs)} runs)")
+            f"{record['start']:.3f} → {phase:.3f}"
+            + ("" if record["std_rad"] is None else f" ± {2 * record['std_rad']:.3f} (2σ)")
+            + f" rad ({len(record['runs'])} of {len(data.runs)} runs)")
         records.append(record | {"read_off": record["start"]})
     return current, records

@@ -97,3 +97,33 @@ def test_without_joint_material_every_rail_holds_the_material(monkeypatch, tmp_p
                          state_dir=None, fingerprint={}, restart=False, progress=False,
                          material_std={P1: 1.0}, joint_material=False, log=lambda _m: None)
     assert seen == [False] and fit.model.material == pset.material
+
+
+def test_a_tuned_phases_std_conditions_every_rails_fit(monkeypatch, tmp_path):
+    """The pitch pattern's phase is tuned on the lead rail and held in every fit: each rail's fit gets its
+    std beside the material's (with none of the material's, alone), so its std holds what the phase passes on."""
+    pset = load_params(None)
+    current = RunModel(pset.material, pset.drive, {"A": (0.18, 0.25, 2e-4), "B": (0.19, 0.2, 2e-4)},
+                       frozenset({"pitch_pattern"}), EffectParams(pitch_deviation_m=4e-5, pitch_cavities=3.0))
+    record = {"effect": "pitch_pattern", "field": "pitch_phase_rad", "start": 0.0, "tuned": 2.4, "std_rad": 0.07,
+              "runs": ["r0", "r1"], "read_off": 0.0}
+    monkeypatch.setattr(close_loop_faithful, "tune_lines", lambda fine, d, m, log: (m, [record]))
+    seen = []
+
+    def fake_fit(coarse, fine, d, spec, theta_c, *rest):
+        seen.append((d.rail, rest[-2], spec.effect_params.pitch_phase_rad))
+        info = {"reporting_model": "K=1", "reporting_dt_s": 5e-5, "step": {}}
+        return FineResult(theta_c, 0.01 * theta_c, np.zeros((1, 4)), info, None), []
+
+    monkeypatch.setattr(close_loop_faithful, "_fit_rail", fake_fit)
+    data = {"A": _rail(3), "B": _rail(2)}
+    for r, d in data.items():
+        d.rail = r
+    model = types.SimpleNamespace(segments=90, segment_links=6)
+    for material_std, expected in (({P1: 1.0}, {P1: 1.0, "pitch_phase_rad": 0.07}), (None, {"pitch_phase_rad": 0.07})):
+        seen.clear()
+        fit = faithful_refit(model, model, data, ["A", "B"], current, (), iterations=1, fit_speed_from_m_s=0.15,
+                             state_dir=None, fingerprint={}, restart=False, progress=False,
+                             material_std=material_std, joint_material=False, log=lambda _m: None)
+        assert seen == [("A", expected, 2.4), ("B", expected, 2.4)]
+        assert fit.model.effect_params.pitch_phase_rad == 2.4

@@ -9,7 +9,7 @@ from _small_rig import small_rig
 
 from fitting.close_loop_candidates import RunModel
 from fitting.friction import prepare_rail
-from fitting.line_tuning import tune_lines, zoom_line_hz
+from fitting.line_tuning import tune_lines, weighted_phase_mean, zoom_line_hz
 from fitting.virtual_rig import run_id, write_virtual_dataset
 from jaxchain import build_model, load_dataset, load_params
 from jaxchain.params import EffectParams
@@ -86,3 +86,18 @@ def test_tuning_turns_a_pitch_patterns_phase_from_0_to_the_one_a_finer_model_mad
     assert miss < 0.25 < fields.pitch_phase_rad - 0.75
     assert tuned.effect_params.pitch_phase_rad == rec["tuned"]
     assert tuned.effect_params.pitch_deviation_m == fields.pitch_deviation_m
+    steps, weights = np.array(list(rec["run_steps_rad"].values())), np.array(list(rec["run_weights"].values()))
+    assert rec["std_rad"] == weighted_phase_mean(steps, weights)[1]  # None from one run
+    assert (rec["std_rad"] is None) == (len(rec["runs"]) < 2)
+
+
+def test_weighted_phase_mean_is_the_weighted_mean_of_the_deviations_across_the_branch_cut():
+    """Steps π − 0.2 and −π + 0.2 lie 0.2 rad either side of π: their circular mean is π (taken as numbers
+    they average 0), and a mean of two deviations ±0.2 with one variance from their scatter has the std
+    √((0.2² + 0.2²)/2² · 2/1) = 0.2.  Weights 3 and 1 on deviations −0.1 and +0.3 from π: to first order
+    the mean stays at π, and the std is √((9·0.1² + 0.3²)/4² · 2) = 0.15."""
+    mean, std = weighted_phase_mean(np.array([np.pi - 0.2, -np.pi + 0.2]), np.ones(2))
+    assert np.isclose(abs(mean), np.pi) and np.isclose(std, 0.2)
+    mean, std = weighted_phase_mean(np.array([np.pi - 0.1, -np.pi + 0.3]), np.array([3.0, 1.0]))
+    assert abs(np.angle(np.exp(1j * (mean - np.pi)))) < 0.01 and np.isclose(std, 0.15, rtol=0.02)
+    assert weighted_phase_mean(np.array([1.0]), np.ones(1)) == (1.0, None)
