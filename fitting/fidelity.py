@@ -630,7 +630,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
 
 
 CORRECTED_SPAN = 1 / 3
-"""The stick–slip corrected grid's span, as a fraction of the coarse grid's about the coarse optimum
+"""The stick–slip corrected grid's span, as a fraction of the span rule's at the coarse optimum
 (:func:`fitting.friction.stick_slip_span`).  At a ninth, `fit-friction`'s rail B on rig-baseline could
 move μ0 by at most ±0.0043 from the coarse optimum 0.2718, and stayed at +4.8 % of the truth 0.26; the
 corrected cost averaged over 3 coarse realisations was lowest 0.012 below it (docs/friction.md).  The
@@ -643,8 +643,9 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     """Stick–slip rail: a grid on the coarse model corrected by the fine model's offset at ``theta_c``.
 
     The fine model runs at the converged step; its band statistics at the coarse optimum give the
-    offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model, over
-    :data:`CORRECTED_SPAN` of the coarse grid's span about θc, matches the
+    offset o = S_fine(θc) − S_coarse(θc) (B, bands), and a grid on the coarse model about θc, over
+    :data:`CORRECTED_SPAN` of the span the coarse grid's rule gives there
+    (:func:`fitting.friction.stick_slip_span` at θc; the coarse grid took it at its start), matches the
     measured statistics minus o (an additive, zeroth-order correction of the coarse model).  The
     std has the last grid's spread, the statistics' misfit (:func:`statistics_std`), the
     coarse-vs-fine difference and, in quadrature, the shift that the fine statistics' change on the
