@@ -181,7 +181,7 @@ class TimeStepChoice:
     Attributes:
         rule: 'converged', 'stable' or 'given' (a step in seconds was passed).
         dt_s: the step used, s.
-        stability_dt_s: the stability rule's step (0.9 of 2/ω_max on the sample ladder), s.
+        stability_dt_s: the stability rule's step (0.9 of 2/ω_max, whole steps per sample), s.
         reason: one line saying which step and why.
         convergence: the probe's :class:`StepConvergence` (rule 'converged' with a probe run), else None.
         probe_variants: the variants the probe simulated (indices into the batch).

@@ -83,33 +83,20 @@ def _cached_model(rig: Rig, segment_links: int) -> ChainModel:
     return build_model(rig, segment_links)
 
 
-def step_ladder(needed: float) -> int:
-    """The smallest step count per sample ≥ ``needed`` on a fixed ladder: 1 … 8, then m·2^e (m = 4 … 7).
-
-    A rung costs at most 25 % more steps than the fewest stable ones.  Compiled code no longer
-    depends on it (the step is a traced value, :class:`jaxchain.stepper.TimeStep`); it stays so
-    that the runs, fits and their regression fixtures keep their results.
-    """
-    n = max(1, math.ceil(needed - 1e-9))
-    if n <= 8:
-        return n
-    e = n.bit_length() - 3
-    return -(-n // (1 << e)) << e
-
-
 def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = None,
                      name: str = "dt_s") -> tuple[float, int, float]:
     """The integration step: (dt, steps per sensor sample, stability limit).
 
-    Without ``dt_s``: the sensor period over the :func:`step_ladder` rung of the
-    steps that STEP_SAFETY × 2/ω_max needs.  A requested ``dt_s`` beyond the limit
+    Without ``dt_s``: the sensor period over the fewest whole steps per sample at which the step is
+    within STEP_SAFETY × 2/ω_max (the step is a traced value, so any count reuses the compiled
+    code).  A requested ``dt_s`` beyond the limit
     is refused (the message names the option ``name``); one within it is rounded
     down to a whole number of steps per sample.
     """
     limit = 2.0 / highest_angular_frequency(model, p)
     period = 1.0 / model.rig.sample_rate_hz
     if dt_s is None:
-        steps = step_ladder(period / (STEP_SAFETY * limit))
+        steps = max(1, math.ceil(period / (STEP_SAFETY * limit) - 1e-9))
         return period / steps, steps, limit
     if dt_s > limit:
         raise UnstableTimeStepError(

@@ -2,7 +2,6 @@
 several devices give the same results as one."""
 
 import json
-import math
 import os
 import signal
 import subprocess
@@ -19,7 +18,7 @@ import jaxchain
 from jaxchain import build_model, load_params, load_rig
 from jaxchain.ensemble import ensemble, run_ensemble, variant_params
 from jaxchain.resume import StaleStateError
-from jaxchain.simulate import run_model, step_ladder
+from jaxchain.simulate import run_model
 from jaxchain.sweep import chunk_done, run_sweep
 
 RIG = load_rig()
@@ -55,14 +54,6 @@ def test_diverging_variant_is_flagged_and_others_untouched():
     # bit for bit, float32: chunks are whole vector registers (tests/test_lane_independence.py)
     np.testing.assert_array_equal(res.metrics.accel_rms_m_s2[[0, 2]], alone.metrics.accel_rms_m_s2)
     np.testing.assert_array_equal(res.psd[[0, 2]], alone.psd)
-
-
-@pytest.mark.parametrize("needed", [0.3, 1.0, 7.9, 8.0, 8.01, 9.0, 11.2, 16.0, 27.5, 28.0, 29.0, 100.0, 1000.3])
-def test_step_ladder_is_stable_and_at_most_a_quarter_above_the_fewest_steps(needed):
-    rung = step_ladder(needed)
-    fewest = math.ceil(needed - 1e-9)
-    assert rung >= fewest and (rung == fewest if needed <= 8 else rung <= 1.25 * fewest)
-    assert step_ladder(rung) == rung  # a rung is its own rung: values between two rungs share the upper one
 
 
 _DEVICE_SCRIPT = textwrap.dedent("""

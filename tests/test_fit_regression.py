@@ -14,9 +14,7 @@ against the truth instead.  Tolerances: p1–p5 to 1e-6 relative, the spectral f
 
 from __future__ import annotations
 
-import importlib
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -26,15 +24,6 @@ import _fit_regression_cases as cases
 from fitting.select import RUN_RULE
 
 SAVED = json.loads((Path(__file__).parent / "fixtures" / "fit_regression.json").read_text())
-
-
-@pytest.fixture
-def fixture_step_rule(monkeypatch):
-    """The fixture's commit took ceil(needed) steps per sample; today's step ladder (issue 15) may take a few
-    more (K = 10: 10 instead of 9), a change of the simulations, not of the fits.  The spectral cases use
-    the fixture's rule, so that they compare the fitting code."""
-    simulate_module = importlib.import_module("jaxchain.simulate")  # the package's ``simulate`` is the function
-    monkeypatch.setattr(simulate_module, "step_ladder", lambda needed: max(1, math.ceil(needed - 1e-9)))
 
 
 def test_fixture_says_how_it_was_made():
@@ -50,7 +39,7 @@ def test_hysteresis_fit_is_unchanged():
 
 
 @pytest.mark.slow
-def test_friction_fit_is_unchanged(tmp_path, fixture_step_rule):
+def test_friction_fit_is_unchanged(tmp_path):
     now, before = cases.friction_case(tmp_path), SAVED["friction"]
     np.testing.assert_allclose(now["theta"], before["theta"], rtol=1e-4)
     np.testing.assert_allclose(now["std"], before["std"], rtol=1e-3)
@@ -58,7 +47,7 @@ def test_friction_fit_is_unchanged(tmp_path, fixture_step_rule):
 
 
 @pytest.mark.slow
-def test_close_loop_report_is_unchanged(tmp_path, fixture_step_rule):
+def test_close_loop_report_is_unchanged(tmp_path):
     # The close loop simulates its virtual rig and its candidates in float32.  The fixture predates the
     # faster stepper (issue 12), which computes the same model in another order: float64 records agree to
     # 1e-11 (benchmarks/stepper_records.py), float32 ones round differently, which moves the virtual data's

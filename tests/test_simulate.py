@@ -185,6 +185,7 @@ def test_time_step_beyond_stability_limit_is_refused():
     model, p = build_model(RIG, 4), run_params()
     dt, steps, limit = choose_time_step(model, p)
     assert dt <= 0.9 * limit and steps * dt == pytest.approx(1 / RIG.sample_rate_hz)
+    assert steps == 1 or 1 / RIG.sample_rate_hz / (steps - 1) > 0.9 * limit  # the fewest such steps
     with pytest.raises(UnstableTimeStepError, match="stability limit"):
         run_model(model, p, 1.0, dt_s=1.5 * limit, progress=False)
 
