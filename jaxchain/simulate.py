@@ -87,24 +87,21 @@ def choose_time_step(model: ChainModel, p: ModelParams, dt_s: float | None = Non
                      name: str = "dt_s") -> tuple[float, int, float]:
     """The integration step: (dt, steps per sensor sample, stability limit).
 
-    Without ``dt_s``: the sensor period over the fewest whole steps per sample at which the step is
-    within STEP_SAFETY × 2/ω_max (the step is a traced value, so any count reuses the compiled
-    code).  A requested ``dt_s`` beyond the limit
-    is refused (the message names the option ``name``); one within it is rounded
-    down to a whole number of steps per sample.
+    The step is the sensor period over the fewest whole steps per sample at which it is within
+    ``dt_s``, or without ``dt_s`` within STEP_SAFETY × 2/ω_max (the step is a traced value, so any
+    count reuses the compiled code).  A requested ``dt_s`` beyond the limit is refused (the message
+    names the option ``name``).
     """
     limit = 2.0 / highest_angular_frequency(model, p)
     period = 1.0 / model.rig.sample_rate_hz
-    if dt_s is None:
-        steps = max(1, math.ceil(period / (STEP_SAFETY * limit) - 1e-9))
-        return period / steps, steps, limit
-    if dt_s > limit:
+    if dt_s is not None and dt_s > limit:
         raise UnstableTimeStepError(
             f"time step {dt_s:.3g} s exceeds the stability limit {limit:.3g} s of this chain "
             f"(highest eigenfrequency {1 / (math.pi * limit):.4g} Hz for {model.segments} segments); "
             f"use {name} ≤ {limit:.3g} s (the stability step is {STEP_SAFETY:g} of the limit)"
         )
-    steps = max(1, math.ceil(period / dt_s - 1e-9))
+    target = STEP_SAFETY * limit if dt_s is None else dt_s
+    steps = max(1, math.ceil(period / target - 1e-9))
     return period / steps, steps, limit
 
 
