@@ -137,8 +137,8 @@ def judge_candidate(model: ChainModel, data: dict[str, RailRuns], steady: list[s
         label = f"fit {cand.name} on rail {rail}"
         key = f"effect:{number}:{cand.name}:{rail}"
         if cand.slow_runs:
-            theta, sd, _ = grid_search(sim, cand.starts[0], span=np.asarray(cand.span), points=7, rounds=3,
-                                       progress=progress, label=label, state=state, key=key)
+            theta, sd = grid_search(sim, cand.starts[0], span=np.asarray(cand.span), points=7, rounds=3,
+                                    progress=progress, label=label, state=state, key=key)[:2]
         else:
             res = descend(sim, cand.starts, iterations=cfg.effect_iterations, state=state, key=key,
                           progress=progress, label=label)

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from jaxchain.resume import ResumeState
 from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
 
-from ._lm import SPECTRAL, Secants, central_differences, damped_step, gauss_newton_covariance, sum_of_squares
+from ._lm import SPECTRAL, Secants, damped_step, gauss_newton_covariance, sum_of_squares
 from .spectra import level_db
 from .stages import StageClock
 
@@ -293,33 +293,6 @@ def joint_std_floor(joint_std: np.ndarray, held_std: np.ndarray, prior_std: np.n
     if runs > joint_std.size:
         return joint_std
     return np.maximum(joint_std, np.concatenate([held_std, prior_std]))
-
-
-def statistics_std(sim, theta: np.ndarray, target: np.ndarray, step: np.ndarray,
-                   target_change: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Std of the searched unknowns (``step`` > 0) of a fit on band statistics, from their misfit.
-
-    The sensitivities S of the statistics (B·bands) to the unknowns by central differences of
-    ``step`` (one coarse simulation of 2k + 1 candidates), the misfit s² = Σ(stats − target)² /
-    (n − k) at θ — a chaotic record's realisation noise and what the model misses, both — and
-    s²(SᵀS)⁻¹, as for the gradient rails; 0 for the held unknowns.
-
-    Returns:
-        (std (k,), shift (k,)): the shift (SᵀS)⁻¹SᵀΔ of the searched unknowns that moving the target
-        by ``target_change`` Δ (B, bands) would cause, to first order (zeros without it).
-    """
-    def statistics(points):  # (N, k) → (N, B·bands)
-        stats = sim.statistics_db(np.asarray(sim.psd(jnp.asarray(points, jnp.float32))))
-        return stats.reshape(len(points), -1)
-
-    at, S = central_differences(statistics, theta, step, centre=True)
-    r = at[0] - np.asarray(target).reshape(-1)
-    active = np.asarray(step) > 0
-    cov = gauss_newton_covariance(S[0], float(r @ r), r.size, active)
-    shift = np.zeros(len(active))
-    if target_change is not None:
-        shift[active] = np.linalg.pinv(S[0][:, active]) @ np.asarray(target_change).reshape(-1)
-    return np.sqrt(np.clip(np.diag(cov), 0, None)), shift
 
 
 def remaining_step(jacobian: np.ndarray, residuals: np.ndarray) -> np.ndarray:
@@ -637,6 +610,14 @@ corrected cost averaged over 3 coarse realisations was lowest 0.012 below it (do
 close loop's corrected grid had a third, and its rail B came out at +1.0 %."""
 
 
+TARGET_REALISATIONS = 3
+"""The corrected grid's target, measured statistics − (fine − coarse at θc), is three realisations of a
+chaotic record: the record's, the fine model's and the coarse model's at θc, each taken to scatter as a
+grid point does.  That is an upper bound: on rig-baseline rail B the band levels at θc scattered by
+0.81 dB rms (fine) and 0.95 dB (coarse) over six realisations, the grid's points about their response
+surface by 1.8–2.2 dB (docs/friction.md, *The corrected grid's realisation scatter*)."""
+
+
 def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coarse_std: np.ndarray,
                         theta_range: np.ndarray, *, points: int, rounds: int, compare: bool,
                         state: ResumeState | None, progress: bool) -> FineResult:
@@ -647,15 +628,18 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     :data:`CORRECTED_SPAN` of the span the coarse grid's rule gives there
     (:func:`fitting.friction.stick_slip_span` at θc; the coarse grid took it at its start), matches the
     measured statistics minus o (an additive, zeroth-order correction of the coarse model).  The
-    std has the last grid's spread, the statistics' misfit (:func:`statistics_std`), the
-    coarse-vs-fine difference and, in quadrature, the shift that the fine statistics' change on the
-    step check's last halving (``info["step"]["last_halving_dB"]``, :func:`band_level_change_db`) would
-    cause: a stick–slip step may be the finest tried and still not converged.  Where it is, that
-    halving is the one *to* the step, taken for the next one's (it bounds the next where the step's
-    error shrinks on halving).  It costs no simulation: a fine one of the rail at half the step did
-    before, for a shift of the same size on rig-baseline rail B (docs/friction.md).
+    std has the last grid's spread, the realisation scatter of the search
+    (:func:`fitting.grid_scatter.realisation_std` on the grid's response surface; the target is three
+    realisations: the record, the fine and the coarse model at θc), the coarse-vs-fine difference and,
+    in quadrature, the shift that the fine statistics' change on the step check's last halving
+    (``info["step"]["last_halving_dB"]``, :func:`band_level_change_db`) would cause, to first order
+    through the surface's sensitivities: a stick–slip step may be the finest tried and still not
+    converged.  Where it is, that halving is the one *to* the step, taken for the next one's (it bounds
+    the next where the step's error shrinks on halving).  It costs no simulation: a fine one of the rail
+    at half the step did before, for a shift of the same size on rig-baseline rail B (docs/friction.md).
     """
     from .friction import RailSimulator, grid_search, stick_slip_span
+    from .grid_scatter import ResponseSurface, realisation_std
 
     spec = coarse_sim.spec
     span = stick_slip_span(theta_c) * CORRECTED_SPAN
@@ -675,13 +659,18 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
     target = coarse_sim.statistics_db(data.psd) - offset
     halving = np.asarray(conv["last_halving_dB"])  # the step check's last halving, for the next one's (B, bands)
     with clock.stage("the corrected grid"):
-        theta, grid_std, _ = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds,
-                                         progress=progress, state=state, key="fine_grid", target=target, label=label)
+        grid = grid_search(coarse_sim, theta_c, span=span, points=points, rounds=rounds,
+                           progress=progress, state=state, key="fine_grid", target=target, label=label)
+    theta = grid.theta
     with clock.stage(f"the fine spectra of the rail's {len(data.runs)} runs"):
         psd = fine.spectra(theta[None])[0]
-    with clock.stage("the statistics' sensitivities"):
-        stat_std, half_shift = statistics_std(coarse_sim, theta, target, span, target_change=-halving)
-    std = np.sqrt(grid_std**2 + stat_std**2 + (theta - theta_c) ** 2 + half_shift**2)
+    surface = ResponseSurface(grid.points, grid.statistics, theta_c, span / 2)
+    scatter = realisation_std(surface, target, theta_c, span, points=points, rounds=rounds,
+                              target_realisations=TARGET_REALISATIONS)
+    active = surface.active
+    half_shift = np.zeros(len(theta))
+    half_shift[active] = np.linalg.pinv(surface.jacobian(theta)[:, active]) @ -halving.reshape(-1)
+    std = np.sqrt(grid.std**2 + scatter**2 + (theta - theta_c) ** 2 + half_shift**2)
     table = None
     if compare:
         reporting = _label(fine_model, fine.dt_s)
@@ -698,9 +687,11 @@ def fine_stick_slip_fit(coarse_sim, fine_model, data, theta_c: np.ndarray, coars
             "reporting_segment_links": fine_model.segment_links, "reporting_dt_s": fine.dt_s, "step": conv,
             "stage_s": clock.seconds, "coarse": dict(zip(names, map(float, theta_c))),
             "coarse_minus_fine": dict(zip(names, map(float, theta_c - theta))),
-            "std_parts": {"grid_spread": dict(zip(names, map(float, grid_std))),
-                          "statistics_misfit": dict(zip(names, map(float, stat_std))),
+            "std_parts": {"grid_spread": dict(zip(names, map(float, grid.std))),
+                          "realisation_scatter": dict(zip(names, map(float, scatter))),
                           "coarse_vs_fine": dict(zip(names, map(float, np.abs(theta - theta_c)))),
                           "finer_step_shift": dict(zip(names, map(float, half_shift)))},
-            "statistics_offset_dB": offset.tolist(), "coarse_std": dict(zip(names, map(float, coarse_std)))}
+            "statistics_offset_dB": offset.tolist(),
+            "statistics_scatter_dB": float(np.sqrt(np.mean(surface.scatter**2))),
+            "coarse_std": dict(zip(names, map(float, coarse_std)))}
     return FineResult(theta, std, psd, info, table)

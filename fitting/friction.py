@@ -26,6 +26,7 @@ import contextlib
 import dataclasses
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -380,42 +381,75 @@ def stick_slip_span(theta: np.ndarray) -> np.ndarray:
     return np.array([0.3 * abs(theta[0]), 2.0 * abs(theta[1]), 0.0])
 
 
+class GridFit(NamedTuple):
+    """Result of :func:`grid_search`.
+
+    Attributes:
+        theta: the best point (k,); std: the spread of the best 10 % of the last grid (k,); cost: its cost.
+        points: every candidate of every round (N, k); statistics: their statistics (N, B, bands), dB.
+    """
+
+    theta: np.ndarray
+    std: np.ndarray
+    cost: float
+    points: np.ndarray
+    statistics: np.ndarray
+
+
+def grid_round(evaluate, target: np.ndarray, centre: np.ndarray, half: np.ndarray, points: int,
+               best: np.ndarray, cost: float):
+    """One round of :func:`grid_search`: ``points`` per unknown over centre ± half (half 0: held there).
+
+    ``evaluate`` maps candidates (N, k) to their statistics (N, B, bands); the cost of each is the mean
+    squared dB difference to ``target`` (B, bands).  Returns (candidates, statistics, costs, best, cost),
+    best and cost the better of the given ones and this round's.
+    """
+    axes = [np.linspace(c - h, c + h, points) if h > 0 else np.array([c]) for c, h in zip(centre, half)]
+    cand = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(centre))
+    stats = np.asarray(evaluate(cand), float)
+    costs = np.mean((stats - target[None]) ** 2, axis=(1, 2))
+    i = int(np.nanargmin(costs))
+    if costs[i] < cost:
+        best, cost = cand[i], float(costs[i])
+    return cand, stats, costs, best, cost
+
+
 def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, points: int, rounds: int,
                 progress: bool, label: str | None = None, state: ResumeState | None = None,
-                key: str = "grid", target: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+                key: str = "grid", target: np.ndarray | None = None) -> GridFit:
     """Derivative-free fit on statistics (band levels in dB) for chaotic (stick–slip) records.
 
     The unknowns with a positive ``span`` (in the friction fit μ0 and G; H is
     held) are searched: each round evaluates a grid of ``points`` per unknown
-    as one vmapped simulation and re-centres a grid of a third the span on the
-    best point. Returns (θ, std of θ from the spread of the best 10 % of the
-    last grid, cost). Each finished round is kept in ``state[key]`` (a
+    as one vmapped simulation (:func:`grid_round`) and re-centres a grid of a third the span on the
+    best point. Each finished round is kept in ``state[key]`` (a
     :class:`jaxchain.resume.ResumeState` saves it; a rerun resumes from it).  ``target``: the
     statistics (B, bands) to match, by default the measured ones.
     """
     target = sim.statistics_db(sim.data.psd) if target is None else np.asarray(target)
     saved = None if state is None else state.get(key)
-    if saved is None:
+    if saved is None or (saved["round"] and "points" not in saved):  # a state of a version that kept no points
         saved = {"round": 0, "centre": list(map(float, theta0)), "half": list(np.asarray(span, float) / 2),
-                 "best": list(map(float, theta0)), "cost": None, "std": [0.0] * len(theta0)}
+                 "best": list(map(float, theta0)), "cost": None, "std": [0.0] * len(theta0),
+                 "points": [], "statistics": []}
     centre, half, best, std = (np.asarray(saved[k], float) for k in ("centre", "half", "best", "std"))
     cost = np.inf if saved["cost"] is None else float(saved["cost"])
+    seen, seen_stats = list(saved["points"]), list(saved["statistics"])
+
+    def evaluate(cand):
+        return sim.statistics_db(sim.psd(jnp.asarray(cand, jnp.float32)))
+
     for done in tqdm(range(int(saved["round"]), rounds), desc=label or f"grid fit rail {sim.data.rail}",
                      disable=not progress, leave=False):
-        axes = [np.linspace(c - h, c + h, points) if h > 0 else np.array([c]) for c, h in zip(centre, half)]
-        cand = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(centre))
-        stats = sim.statistics_db(sim.psd(jnp.asarray(cand, jnp.float32)))
-        costs = np.mean((stats - target[None]) ** 2, axis=(1, 2))
-        i = int(np.nanargmin(costs))
-        if costs[i] < cost:
-            best, cost = cand[i], float(costs[i])
+        cand, stats, costs, best, cost = grid_round(evaluate, target, centre, half, points, best, cost)
         order = np.argsort(costs)[: max(2, len(costs) // 10)]
         std = cand[order].std(axis=0)
         centre, half = best, half / 3
+        seen, seen_stats = seen + cand.tolist(), seen_stats + stats.tolist()
         if state is not None:
             state[key] = {"round": done + 1, "centre": centre.tolist(), "half": half.tolist(), "best": best.tolist(),
-                          "cost": cost, "std": std.tolist()}
-    return best, std, cost
+                          "cost": cost, "std": std.tolist(), "points": seen, "statistics": seen_stats}
+    return GridFit(best, std, cost, np.asarray(seen, float).reshape(-1, len(theta0)), np.asarray(seen_stats, float))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -530,9 +564,9 @@ def fit_friction(dataset: Dataset, material: ZenerParams, drive: DriveParams, mo
         if start[1] < 0:
             fit_data = data
             sim = RailSimulator(model, data, spec, theta_range)
-            theta, std, _ = grid_search(sim, start, span=stick_slip_span(start), points=grid_points,
-                                        rounds=grid_rounds, progress=progress, state=state,
-                                        label=f"grid fit rail {rail}{coarse}")
+            theta, std = grid_search(sim, start, span=stick_slip_span(start), points=grid_points,
+                                     rounds=grid_rounds, progress=progress, state=state,
+                                     label=f"grid fit rail {rail}{coarse}")[:2]
             method = "grid search on band statistics (stick–slip)"
             if fine_model is not None:
                 fine = fine_stick_slip_fit(sim, fine_model, data, theta, std, theta_range, points=grid_points,

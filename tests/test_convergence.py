@@ -13,7 +13,6 @@ from fitting.fidelity import (
     parameter_shift,
     remaining_step,
     run_clustered_covariance,
-    statistics_std,
 )
 from fitting.material_coupling import material_shift_covariance
 from jaxchain import FrictionParams, build_model, load_params, load_rig
@@ -164,30 +163,6 @@ def test_central_differences_are_exact_on_a_quadratic_and_hold_zero_steps():
     np.testing.assert_allclose(jac, exact, atol=1e-12)
     np.testing.assert_allclose(at, f(x))
     assert calls[0] == 2 + 2 * 2 * 2  # the centres and ±step in the two moved entries, in one call
-
-
-def test_statistics_std_of_a_linear_statistics_model_is_the_least_squares_one():
-    rng = np.random.default_rng(4)
-    S, noise = rng.normal(size=(12, 2)), rng.normal(scale=0.3, size=12)
-
-    class Linear:  # statistics (B = 4 runs × 3 bands) linear in (μ0, G); H held
-        def psd(self, theta):
-            return np.asarray(theta)[:, :2] @ S.T
-
-        def statistics_db(self, psd):
-            return np.asarray(psd).reshape(len(psd), 4, 3)
-
-    theta = np.array([0.2, -0.1, 1e-4])
-    target = (theta[:2] @ S.T + noise).reshape(4, 3)
-    change = rng.normal(size=12)  # a finer step's statistics moved by this
-    std, shift = statistics_std(Linear(), theta, target, np.array([0.01, 0.05, 0.0]),
-                                target_change=change.reshape(4, 3))
-    cov = noise @ noise / (12 - 2) * np.linalg.inv(S.T @ S)
-    np.testing.assert_allclose(std[:2], np.sqrt(np.diag(cov)), rtol=1e-4)
-    assert std[2] == 0.0
-    # the least-squares fit to the moved target moves by the shift (exact for linear statistics)
-    np.testing.assert_allclose(shift[:2], np.linalg.lstsq(S, change, rcond=None)[0], rtol=1e-4)
-    assert shift[2] == 0.0
 
 
 def test_a_stick_slip_fits_std_holds_the_shift_its_fine_models_last_step_halving_would_cause(monkeypatch):
