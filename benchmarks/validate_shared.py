@@ -62,10 +62,13 @@ def _run(argv: list[str], log) -> float:
 def joint_material_rows(ds: str, command: str, prefix: str, joint: dict | None, truth_material: dict,
                         seconds) -> list[dict]:
     """Rows of the p1–p5 a fit took with the friction (``fidelity.joint_material`` of a rail: SI fields,
-    value and std), against the truth in the paper's units (N/mm, …: SI / 1000)."""
+    value and std), against the truth in the paper's units (N/mm, …: SI / 1000).  Effect fields fitted
+    with them (a second arm's k3, d3) are the effect rows' (their truth is in hidden.toml)."""
     rows = []
     for field, v in (joint or {}).get("values", {}).items():
         key = field.split("_")[0]
+        if key not in MATERIAL_SI:
+            continue
         rows.append(_row(ds, command, f"{prefix}{key}", truth_material[MATERIAL_SI[key]], v["joint"] / 1e3,
                          v["joint_std"] / 1e3, seconds))
     return rows
@@ -144,7 +147,7 @@ def validate(data: Path, out: Path, only: tuple[str, ...], datasets: tuple[str, 
                                  for k, v in e.get("pm_2sigma", {}).items()}
                 for eff in hidden.get("effect", []):
                     for field, value in hidden_field_values(eff, pitch_m):
-                        two = effect_2sigma.get(field)
+                        two = 2 * joint[field]["joint_std"] if field in joint else effect_2sigma.get(field)
                         rows.append(_row(ds, "close-loop", field, value, params.get(field),
                                          None if not two else two / 2, sec))
                 found = [e["name"] for e in rep.get("effects", [])]
