@@ -43,8 +43,10 @@ class ResponseSurface:
     """Per statistic, a quadratic in the searched unknowns fitted to a grid's points by least squares.
 
     Args:
-        points: the grid's candidates (N, k); statistics: theirs (N, B, bands), dB (non-finite rows dropped).
-        centre, half: the scales (k,) of the unknowns, x = (θ − centre)/half; the unknowns with half 0 are held.
+        points: the grid's candidates (N, k).
+        statistics: their statistics (N, B, bands), dB; rows with a non-finite one are dropped.
+        centre: the origin (k,) of the scaled unknowns x = (θ − centre)/half.
+        half: their scales (k,); the unknowns with half 0 are held.
 
     Attributes:
         scatter: the residuals' std per statistic (B, bands), dB, with N − q degrees of freedom.
