@@ -381,6 +381,10 @@ def stick_slip_span(theta: np.ndarray) -> np.ndarray:
     return np.array([0.3 * abs(theta[0]), 2.0 * abs(theta[1]), 0.0])
 
 
+GRID_SHRINK = 3
+"""Each round of :func:`grid_search` re-centres on the best point with a grid this many times narrower."""
+
+
 class GridFit(NamedTuple):
     """Result of :func:`grid_search`.
 
@@ -421,8 +425,8 @@ def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, poi
 
     The unknowns with a positive ``span`` (in the friction fit μ0 and G; H is
     held) are searched: each round evaluates a grid of ``points`` per unknown
-    as one vmapped simulation (:func:`grid_round`) and re-centres a grid of a third the span on the
-    best point. Each finished round is kept in ``state[key]`` (a
+    as one vmapped simulation (:func:`grid_round`) and re-centres a grid of 1/:data:`GRID_SHRINK` the
+    span on the best point. Each finished round is kept in ``state[key]`` (a
     :class:`jaxchain.resume.ResumeState` saves it; a rerun resumes from it).  ``target``: the
     statistics (B, bands) to match, by default the measured ones.
     """
@@ -444,7 +448,7 @@ def grid_search(sim: RailSimulator, theta0: np.ndarray, *, span: np.ndarray, poi
         cand, stats, costs, best, cost = grid_round(evaluate, target, centre, half, points, best, cost)
         order = np.argsort(costs)[: max(2, len(costs) // 10)]
         std = cand[order].std(axis=0)
-        centre, half = best, half / 3
+        centre, half = best, half / GRID_SHRINK
         seen, seen_stats = seen + cand.tolist(), seen_stats + stats.tolist()
         if state is not None:
             state[key] = {"round": done + 1, "centre": centre.tolist(), "half": half.tolist(), "best": best.tolist(),

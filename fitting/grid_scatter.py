@@ -5,7 +5,7 @@ realisation, whose band levels scatter about their mean, and so is the record it
 point moves with them.  The std of the friction fitted on statistics then needs that scatter, which
 the misfit-and-sensitivity std (s²(SᵀS)⁻¹ from central differences of single realisations) misses:
 differences of noisy statistics make S too steep and the std too small.  Measured on rig-baseline's
-stick–slip rail B (docs/friction.md, *The corrected grid's realisation scatter*): four realisations of
+stick–slip rail B (docs/friction.md, *The corrected grid's realisation scatter*): six realisations of
 the corrected grid, with the record and the coarse optimum the same, chose G from −0.201 to −0.269 s/m.
 
 So the grid's own points estimate what the realisations do: per statistic, a quadratic response
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .friction import grid_round
+from .friction import GRID_SHRINK, grid_round
 
 DRAWS = 200
 """Searches on the response surface, each with a fresh draw of the scatter."""
@@ -104,6 +104,6 @@ def realisation_std(surface: ResponseSurface, target: np.ndarray, theta0: np.nda
         best, cost = centre, np.inf
         for _ in range(rounds):
             _, _, _, best, cost = grid_round(evaluate, drawn, centre, half, points, best, cost)
-            centre, half = best, half / 3
+            centre, half = best, half / GRID_SHRINK
         ends.append(best)
     return np.where(surface.active, np.std(ends, axis=0), 0.0)
