@@ -32,6 +32,7 @@ from jaxchain.resume import ResumeState
 from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
 
 from ._lm import SPECTRAL, Secants, damped_step, gauss_newton_covariance, sum_of_squares
+from .cost_texture import CostLog, cost_texture, texture_covariance
 from .spectra import level_db
 from .stages import StageClock
 
@@ -295,6 +296,15 @@ def joint_std_floor(joint_std: np.ndarray, held_std: np.ndarray, prior_std: np.n
     return np.maximum(joint_std, np.concatenate([held_std, prior_std]))
 
 
+def joint_texture_points(held: tuple[np.ndarray, np.ndarray], joint: tuple[np.ndarray, np.ndarray],
+                         material_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points (N, k + m) and costs (N,) of a joint descent's cost: its own, and the held descent's (k)
+    at the material's prior centre ``material_z`` (m,), where the joint cost (spectra, friction prior, the
+    material's prior, 0 there) equals the held one."""
+    lifted = np.hstack([held[0], np.tile(material_z, (len(held[0]), 1))])
+    return np.vstack([lifted, joint[0]]), np.concatenate([held[1], joint[1]])
+
+
 def remaining_step(jacobian: np.ndarray, residuals: np.ndarray) -> np.ndarray:
     """The Gauss–Newton step −(JᵀJ)⁺Jᵀr still to go from the descent's end point: how far it stopped short, (k,)."""
     return -np.linalg.pinv(jacobian) @ residuals
@@ -493,8 +503,9 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                               float64=True)
     fine = RailSimulator(fine_model, fit_data, spec, theta_range, dt_s=conv["dt_s"], float64=True)
     clock.label = label = f"fit rail {data.rail} · fine {_label(fine_model, fine.dt_s)} float64"
-    res, jac = scaled_residuals(fine, prior, prior_weight)
-    wide_jac = scaled_residuals(fine, prior, prior_weight, step=WIDE_JACOBIAN_STEP, with_points=True)[1]
+    held_log = CostLog(len(spec.names), state, "fine_points")  # the held descent's points: the texture's samples
+    res, jac = scaled_residuals(fine, prior, prior_weight, log=held_log)
+    wide_jac = scaled_residuals(fine, prior, prior_weight, step=WIDE_JACOBIAN_STEP, with_points=True, log=held_log)[1]
     with clock.stage(f"the fine cost of {len(candidates)} start(s)"):
         chosen = fine_start(res, candidates / scale, state)
     z0 = np.asarray(chosen["candidates"][chosen["best"]])
@@ -513,12 +524,17 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
     own_std, _, own = fit_std(fd.jacobian, fd.residuals, bins, corr)
     freed = coupling.coupled(own_std) if coupling is not None and joint_material else ()
     rep_spec, rep_fd = spec, fd  # the unknowns reported: the friction, and the material fitted with it
+    held_points = held_log.points()
+    rep_points = held_points
     if coupling is not None and freed:
+        joint_log = CostLog(len(names) + len(freed), state, "joint_points")
         with clock.stage(f"joint descent with {', '.join(freed)}"):
             rep_spec, rep_fd = joint_material_descent(
                 fine, coupling, freed, fd, own["s2"], prior=prior, prior_weight=prior_weight,
                 theta_range=theta_range, state=state, progress=progress, label=f"{label} · with {', '.join(freed)}",
-                std=lambda J, r: fit_std(J, r, bins, corr)[0])
+                std=lambda J, r: fit_std(J, r, bins, corr)[0], log=joint_log)
+        rep_points = joint_texture_points(held_points, joint_log.points(), coupling.values[
+            [coupling.fields.index(f) for f in freed]] / rep_spec.scale[len(names):])
     k, rep_scale = len(names), rep_spec.scale
     theta_all = rep_fd.z * rep_scale
     theta = theta_all[:k]
@@ -538,11 +554,16 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
         conditioning[:k, :k] = coupling.covariance([f for f in coupling.fields if f not in freed])
     std_z, _, parts = fit_std(rep_fd.jacobian, rep_fd.residuals, bins, corr, shift, runs=len(d.runs),
                               bins_per_run=d.weights.shape[1], conditioning=conditioning)
-    std_z = np.sqrt(std_z**2 + short**2)  # a descent stopped by its iteration budget: the way still to go
+    texture = cost_texture(*rep_points, rep_fd.z)
+    texture_std = np.sqrt(np.clip(np.diag(texture_covariance(rep_fd.jacobian, texture.std)), 0, None))
+    # a descent stopped by its iteration budget: the way still to go; one stopped in the cost's texture
+    std_z = np.sqrt(std_z**2 + short**2 + texture_std**2)
     held_std = None
     if coupling is not None and freed:
         held_std = fit_std(fd.jacobian, fd.residuals, bins, corr, runs=len(d.runs), bins_per_run=d.weights.shape[1],
                            conditioning=coupling.covariance())[0]
+        held_texture = cost_texture(*held_points, fd.z)
+        held_std = np.sqrt(held_std**2 + np.diag(texture_covariance(fd.jacobian, held_texture.std)))
         prior_std = np.array([coupling.std[coupling.fields.index(f)] for f in freed]) / rep_scale[k:]
         std_z = joint_std_floor(std_z, held_std, prior_std, len(d.runs))
     all_fine = RailSimulator(fine_model, data, rep_spec, span, dt_s=fine.dt_s, float64=True) if (
@@ -583,11 +604,12 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                           **{key: dict(zip(rep_spec.names, map(float, x * rep_scale))) for key, x in (
                               ("gauss_newton", parts["gauss_newton_std"]),
                               ("run_clustered", parts["run_clustered_std"]),
-                              ("finer_step_shift", shift), ("remaining_step", short))},
+                              ("finer_step_shift", shift), ("remaining_step", short),
+                              ("cost_texture", texture_std))},
                           "material": None if coupling is None else
                           dict(zip(names, map(float, parts["conditioning_std"][:k] * scale))),
                           "material_shifts": None if coupling is None else coupling.shifts_si(names, scale)},
-            "record_noise_dB": float(noise_db)}
+            "cost_texture": texture.as_dict(), "record_noise_dB": float(noise_db)}
     material = dict(zip(freed, map(float, theta_all[k:])))
     if coupling is not None and freed:
         info["joint_material"] = {

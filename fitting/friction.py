@@ -342,14 +342,15 @@ def scaled_spectral_residuals(sim: RailSimulator, z):
 
 
 def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_weight=0.0,
-                     step: float = JACOBIAN_STEP, with_points: bool = False):
+                     step: float = JACOBIAN_STEP, with_points: bool = False, log=None):
     """(residuals, Jacobian) of the scaled unknowns z = θ/scale, host functions in float64 NumPy.
 
     residuals: z (C, k) → weighted dB spectral residuals of every run (C, R) (R = runs × bins, then the
     prior's k entries √w·(z − prior/scale) if any weight ``prior_weight`` (a number, or one per
     unknown (k,)) is > 0); Jacobian: z (C, k) → (C, R, k), central differences with ``step``
     (:data:`JACOBIAN_STEP`) in every unknown, the 2k·C points in one simulation, non-finite entries 0 —
-    with ``with_points`` the :class:`fitting._lm.Secants` (J and the points' residuals).
+    with ``with_points`` the :class:`fitting._lm.Secants` (J and the points' residuals). A
+    :class:`fitting.cost_texture.CostLog` ``log`` records every point either simulates.
     """
     scale = sim.spec.scale
     k = len(scale)
@@ -369,6 +370,9 @@ def scaled_residuals(sim: RailSimulator, prior: np.ndarray | None = None, prior_
     def residuals(z):
         with context:
             return np.asarray(resid_j(jnp.asarray(z, dtype)), float)
+
+    if log is not None:
+        residuals = log.wrap(residuals)
 
     steps = np.full(k, step)
     if with_points:

@@ -137,7 +137,7 @@ def material_conditioning(fine_model, fit_data, spec, theta_range: np.ndarray, d
 
 def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[str, ...], descent, s2: float, *,
                            prior: np.ndarray | None, prior_weight: float, theta_range: np.ndarray,
-                           state: ResumeState | None, progress: bool, label: str, std):
+                           state: ResumeState | None, progress: bool, label: str, std, log=None):
     """Descend on the friction and the ``freed`` material parameters together, from the friction fit's end.
 
     The cost is the spectral one plus the material's prior s²·Σ((m − m̂)/σ)², with s² the spectral
@@ -160,6 +160,7 @@ def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[st
         progress: show a progress bar.
         label: its label.
         std: (J, r) → the std of the joint scaled unknowns, the descent's stopping rule.
+        log: a :class:`fitting.cost_texture.CostLog` of the joint points simulated, or None.
 
     Returns:
         (the joint spec — the friction fit's names and the freed fields, whose prior centre is the
@@ -179,7 +180,7 @@ def joint_material_descent(fine_sim, coupling: MaterialCoupling, freed: tuple[st
     span = np.vstack([span, np.concatenate([descent.z * scale[:k], values + 3 * coupling.std[idx]])[None],
                       np.concatenate([descent.z * scale[:k], values - 3 * coupling.std[idx]])[None]])
     sim = RailSimulator(fine_sim.model, fine_sim.data, spec_j, span, dt_s=fine_sim.dt_s, float64=True)
-    res, jac = scaled_residuals(sim, centre, weight)
+    res, jac = scaled_residuals(sim, centre, weight, log=log)
     spectral = coupling.columns.shape[0]
     J0 = np.vstack([np.hstack([descent.jacobian[:spectral], coupling.columns[:, idx]]),
                     np.diag(np.sqrt(weight))])

@@ -93,6 +93,10 @@ def test_ladder_recovers_friction_of_a_finer_model_within_the_targets_and_its_2_
     assert len(start["candidates"]) == 4 and start["fine_costs"][start["chosen"]] == min(start["fine_costs"])
     assert fid["fine_cost"] <= min(start["fine_costs"])
     assert fit.spectral_error_db["after"] < fit.spectral_error_db["before"]
+    # the texture's samples are the points the descent simulated: its end among them, and its std within the total
+    texture = fid["cost_texture"]
+    assert texture["points"] >= 1 and texture["coefficients"] == 10
+    assert all(r["std"][n] >= fid["std_parts"]["cost_texture"][n] >= 0 for n in names)
 
 
 def test_material_conditioning_is_the_refit_shift_of_a_material_moved_by_its_std(finer_data):
