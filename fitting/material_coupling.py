@@ -131,7 +131,11 @@ def material_conditioning(fine_model, fit_data, spec, theta_range: np.ndarray, d
         saved = {"fields": list(fields), "shifts": shifts.tolist(), "columns": ((r[1:] - r[0]).T / step_z).tolist()}
         if state is not None:
             state[key] = saved
-    return MaterialCoupling(tuple(saved["fields"]), values, std, np.asarray(saved["columns"], float),
+    # In the saved fields' order, which the columns and shifts have: a resumed close loop reads its stds
+    # back from a state written with sorted keys, so ``material_std``'s own order may be another.
+    fields = tuple(saved["fields"])
+    values, std = np.array([fixed[f] for f in fields]), np.array([material_std[f] for f in fields])
+    return MaterialCoupling(fields, values, std, np.asarray(saved["columns"], float),
                             np.asarray(saved["shifts"], float))
 
 

@@ -14,7 +14,8 @@ from fitting.fidelity import (
     remaining_step,
     run_clustered_covariance,
 )
-from fitting.material_coupling import material_shift_covariance
+from fitting.friction import ModelSpec
+from fitting.material_coupling import material_conditioning, material_shift_covariance
 from jaxchain import FrictionParams, build_model, load_params, load_rig
 from jaxchain.convergence import TOLERANCE, converged_time_step, record_statistics
 from jaxchain.params import ParameterSet
@@ -392,3 +393,22 @@ def test_lm_host_compares_a_trial_with_its_start_simulated_in_the_same_batch_sha
     out = lm_host(res, jac, starts, iterations=20)
     np.testing.assert_allclose(out.theta, target, atol=1e-3)
     assert out.cost == pytest.approx(np.sum(res(out.theta[None]) ** 2), rel=1e-9)
+
+
+def test_a_resumed_material_conditioning_keeps_each_value_with_its_field(tmp_path):
+    """A close loop resumed reads its material stds back from a state written with sorted keys, in another
+    order than the first run's; the saved conditioning's fields keep theirs, and each value and std stays
+    with its own field (it once paired p4 with p1's value and stopped on an unstable step)."""
+    base = load_params()
+    spec = ModelSpec(base.material, base.drive)
+    first = {"p4_per_m": 0.5, "p1_N_per_m": 900.0, "p3_Ns_per_m": 1800.0}
+    fp = Fingerprint.of("test", options={"case": "conditioning order"})
+    saved = {"fields": list(first), "shifts": np.zeros((3, 3)).tolist(), "columns": np.zeros((4, 3)).tolist()}
+    state = ResumeState(tmp_path / "s.json", fp)
+    state["material_conditioning"] = saved
+    resumed = dict(sorted(first.items()))  # p1, p3, p4
+    coupling = material_conditioning(None, None, spec, np.zeros((1, 3)), 1e-4, np.zeros(3), resumed,
+                                     np.zeros((4, 3)), np.zeros(4), ResumeState(tmp_path / "s.json", fp))
+    assert coupling.fields == tuple(first)
+    for f, value, sd in zip(coupling.fields, coupling.values, coupling.std):
+        assert value == getattr(base.material, f) and sd == first[f]
