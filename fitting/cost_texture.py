@@ -141,3 +141,11 @@ def texture_covariance(jacobian: np.ndarray, texture_std: float) -> np.ndarray:
     """
     j = np.asarray(jacobian, float)
     return float(texture_std) * np.linalg.pinv(j.T @ j)
+
+
+def texture_std(points: np.ndarray, costs: np.ndarray, end: np.ndarray,
+                jacobian: np.ndarray) -> tuple[Texture, np.ndarray]:
+    """σ_τ about a descent's ``end`` (:func:`cost_texture`) and the std it adds to each unknown,
+    √diag(σ_τ·(JᵀJ)⁺) (k,) (:func:`texture_covariance`)."""
+    texture = cost_texture(points, costs, end)
+    return texture, np.sqrt(np.clip(np.diag(texture_covariance(jacobian, texture.std)), 0, None))

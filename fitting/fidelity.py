@@ -32,7 +32,7 @@ from jaxchain.resume import ResumeState
 from jaxchain.spectra import bin_correlation_factor, hann, welch_effective_segments
 
 from ._lm import SPECTRAL, Secants, damped_step, gauss_newton_covariance, sum_of_squares
-from .cost_texture import CostLog, cost_texture, texture_covariance
+from .cost_texture import CostLog, texture_std
 from .spectra import level_db
 from .stages import StageClock
 
@@ -554,16 +554,14 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
         conditioning[:k, :k] = coupling.covariance([f for f in coupling.fields if f not in freed])
     std_z, _, parts = fit_std(rep_fd.jacobian, rep_fd.residuals, bins, corr, shift, runs=len(d.runs),
                               bins_per_run=d.weights.shape[1], conditioning=conditioning)
-    texture = cost_texture(*rep_points, rep_fd.z)
-    texture_std = np.sqrt(np.clip(np.diag(texture_covariance(rep_fd.jacobian, texture.std)), 0, None))
+    texture, textured = texture_std(*rep_points, rep_fd.z, rep_fd.jacobian)
     # a descent stopped by its iteration budget: the way still to go; one stopped in the cost's texture
-    std_z = np.sqrt(std_z**2 + short**2 + texture_std**2)
+    std_z = np.sqrt(std_z**2 + short**2 + textured**2)
     held_std = None
     if coupling is not None and freed:
         held_std = fit_std(fd.jacobian, fd.residuals, bins, corr, runs=len(d.runs), bins_per_run=d.weights.shape[1],
                            conditioning=coupling.covariance())[0]
-        held_texture = cost_texture(*held_points, fd.z)
-        held_std = np.sqrt(held_std**2 + np.diag(texture_covariance(fd.jacobian, held_texture.std)))
+        held_std = np.hypot(held_std, texture_std(*held_points, fd.z, fd.jacobian)[1])
         prior_std = np.array([coupling.std[coupling.fields.index(f)] for f in freed]) / rep_scale[k:]
         std_z = joint_std_floor(std_z, held_std, prior_std, len(d.runs))
     all_fine = RailSimulator(fine_model, data, rep_spec, span, dt_s=fine.dt_s, float64=True) if (
@@ -605,7 +603,7 @@ def fine_gradient_fit(coarse_sim, fine_model, data, fit_data, candidates: np.nda
                               ("gauss_newton", parts["gauss_newton_std"]),
                               ("run_clustered", parts["run_clustered_std"]),
                               ("finer_step_shift", shift), ("remaining_step", short),
-                              ("cost_texture", texture_std))},
+                              ("cost_texture", textured))},
                           "material": None if coupling is None else
                           dict(zip(names, map(float, parts["conditioning_std"][:k] * scale))),
                           "material_shifts": None if coupling is None else coupling.shifts_si(names, scale)},

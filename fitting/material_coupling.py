@@ -116,9 +116,14 @@ def material_conditioning(fine_model, fit_data, spec, theta_range: np.ndarray, d
     fields = tuple(f for f, sd in material_std.items() if f in fixed and np.isfinite(sd) and sd > 0)
     if not fields:
         return None
-    values, std = np.array([fixed[f] for f in fields]), np.array([material_std[f] for f in fields])
+
+    def at(fields: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The fixed values and stds of ``fields``, in their order."""
+        return np.array([fixed[f] for f in fields]), np.array([material_std[f] for f in fields])
+
     saved = None if state is None else state.get(key)
     if saved is None:
+        values, std = at(fields)
         points = np.tile(np.concatenate([theta, values]), (len(fields) + 1, 1))
         points[1:, theta.size:] += np.diag(std)
         spec_m = dataclasses.replace(spec, names=tuple(spec.names) + fields)
@@ -134,8 +139,7 @@ def material_conditioning(fine_model, fit_data, spec, theta_range: np.ndarray, d
     # In the saved fields' order, which the columns and shifts have: a resumed close loop reads its stds
     # back from a state written with sorted keys, so ``material_std``'s own order may be another.
     fields = tuple(saved["fields"])
-    values, std = np.array([fixed[f] for f in fields]), np.array([material_std[f] for f in fields])
-    return MaterialCoupling(fields, values, std, np.asarray(saved["columns"], float),
+    return MaterialCoupling(fields, *at(fields), np.asarray(saved["columns"], float),
                             np.asarray(saved["shifts"], float))
 
 
